@@ -1,0 +1,1 @@
+"""Baselines re-implemented for comparison (CLIP-RT*)."""

@@ -1,0 +1,1 @@
+"""Data: RLDS (TFRecord) read/write, OXE standardisation, Parquet frames and torch datasets."""
