@@ -1,0 +1,169 @@
+"""The LaDA network (paper §3.3–3.4): OpenCLIP encoders, FiLM fusion, the MLP adapter giving the
+action embedding A, the primitive heads of L_IL and the MLP action head of fine-tuning.
+
+    v = f_v(V)  (B, E)      l = f_l(L)  (B, E)          CLIP image / instruction features
+    A = MLP(FiLM(v, l))     (B, E)                        the action embedding (same space as text)
+    P = f_l(D(p))           (B, E)                        primitive descriptions, same text encoder
+    heads(A) -> {translation (B, n_t), rotation (B, n_r), gripper (B, 2)}
+    action_head(A) -> (B, K, 7)                           normalised canonical actions
+
+``clip_model`` is any OpenCLIP model name; ``lada-tiny`` is registered from
+``lada/model_configs/`` (a CPU-sized ViT + text transformer). ``pretrained`` is an OpenCLIP tag
+or a local checkpoint path; nothing is downloaded unless a tag is asked for.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from lada.primitives import PrimitiveSpec
+
+_CONFIG_DIR = Path(__file__).parent / "model_configs"
+FREEZE_CHOICES = ("none", "vision", "text", "all")
+OPENAI_MEAN = (0.48145466, 0.4578275, 0.40821073)
+OPENAI_STD = (0.26862954, 0.26130258, 0.27577711)
+
+
+def _open_clip():
+    import open_clip
+
+    if "lada-tiny" not in open_clip.list_models():
+        open_clip.add_model_config(_CONFIG_DIR)
+    return open_clip
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    clip_model: str = "lada-tiny"
+    pretrained: str | None = None      # OpenCLIP tag or local checkpoint path
+    hidden_dim: int = 512              # MLP adapter and action head width
+    chunk: int = 8                     # K actions predicted per query
+    freeze: str = "none"               # none | vision | text | all (both encoders)
+
+    def __post_init__(self) -> None:
+        if self.freeze not in FREEZE_CHOICES:
+            raise ValueError(f"freeze must be one of {FREEZE_CHOICES}, got {self.freeze!r}")
+        if self.hidden_dim < 1 or self.chunk < 1:
+            raise ValueError(f"hidden_dim and chunk must be >= 1, got {self.hidden_dim}, {self.chunk}")
+        if self.pretrained and not Path(self.pretrained).exists() and "/" in self.pretrained:
+            raise ValueError(f"pretrained checkpoint not found: {self.pretrained}")
+
+    @classmethod
+    def from_params(cls, d: dict[str, Any] | None) -> "ModelConfig":
+        d = dict(d or {})
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown model params {sorted(unknown)}")
+        return cls(**d)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class FiLM(nn.Module):
+    """Feature-wise linear modulation of the image feature by the instruction feature:
+    ``v * (1 + γ(l)) + β(l)``; γ, β start at zero so FiLM starts as the identity."""
+
+    def __init__(self, dim: int, cond_dim: int) -> None:
+        super().__init__()
+        self.proj = nn.Linear(cond_dim, 2 * dim)
+        nn.init.zeros_(self.proj.weight)
+        nn.init.zeros_(self.proj.bias)
+
+    def forward(self, v: torch.Tensor, l: torch.Tensor) -> torch.Tensor:   # (B, D), (B, C) -> (B, D)
+        gamma, beta = self.proj(l).chunk(2, dim=-1)
+        return v * (1 + gamma) + beta
+
+
+def mlp(inp: int, hidden: int, out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(inp, hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU(),
+                         nn.Linear(hidden, out))
+
+
+class LadaModel(nn.Module):
+    def __init__(self, cfg: ModelConfig | None = None, spec: PrimitiveSpec | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg = cfg or ModelConfig()
+        self.spec = spec = spec or PrimitiveSpec()
+        oc = _open_clip()
+        clip, _, _ = oc.create_model_and_transforms(cfg.clip_model, pretrained=cfg.pretrained)
+        self.clip = clip
+        self._tokenizer = oc.get_tokenizer(cfg.clip_model)
+        size = clip.visual.image_size
+        self.image_size = int(size[0] if isinstance(size, (tuple, list)) else size)
+        mean = getattr(clip.visual, "image_mean", None) or OPENAI_MEAN
+        std = getattr(clip.visual, "image_std", None) or OPENAI_STD
+        self.register_buffer("_mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("_std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
+        e = self.embed_dim = int(clip.text_projection.shape[1] if isinstance(clip.text_projection, torch.Tensor)
+                                 else clip.text_projection.out_features)
+        self.film = FiLM(e, e)
+        self.adapter = mlp(e, cfg.hidden_dim, e)
+        self.heads = nn.ModuleDict({n: nn.Linear(e, k) for n, k in spec.sizes().items()})
+        self.action_head = mlp(e, cfg.hidden_dim, cfg.chunk * 7)
+        self._freeze(cfg.freeze)
+
+    def _freeze(self, what: str) -> None:
+        vision = what in ("vision", "all")
+        text = what in ("text", "all")
+        for name, p in self.clip.named_parameters():
+            if (vision and name.startswith("visual.")) or (text and not name.startswith("visual.")):
+                p.requires_grad_(False)
+
+    # ---- inputs -------------------------------------------------------------------------------
+    def preprocess(self, images: torch.Tensor) -> torch.Tensor:
+        """uint8 (B, H, W, 3) -> float (B, 3, S, S), resized and CLIP-normalised."""
+        if images.dtype != torch.uint8 or images.ndim != 4 or images.shape[-1] != 3:
+            raise ValueError(f"images must be uint8 (B, H, W, 3), got {images.dtype} {tuple(images.shape)}")
+        x = images.permute(0, 3, 1, 2).float().div_(255.0)
+        if x.shape[-2:] != (self.image_size, self.image_size):
+            x = F.interpolate(x, size=(self.image_size, self.image_size), mode="bilinear",
+                              antialias=True, align_corners=False)
+        return (x - self._mean) / self._std
+
+    def tokenize(self, texts: list[str]) -> torch.Tensor:
+        """list of B strings -> (B, L) long token ids on the model's device."""
+        return self._tokenizer(list(texts)).to(self._mean.device)
+
+    # ---- features -----------------------------------------------------------------------------
+    def encode_image(self, pixels: torch.Tensor) -> torch.Tensor:          # (B, 3, S, S) -> (B, E)
+        return self.clip.encode_image(pixels)
+
+    def encode_text(self, tokens: torch.Tensor) -> torch.Tensor:           # (B, L) -> (B, E)
+        return self.clip.encode_text(tokens)
+
+    def encode_descriptions(self, descriptions: list[str]) -> torch.Tensor:
+        """(B,) strings -> (B, E). Many samples share one description, so each distinct string is
+        encoded once per call and the rows are gathered back."""
+        uniq: dict[str, int] = {}
+        index = torch.tensor([uniq.setdefault(d, len(uniq)) for d in descriptions], device=self._mean.device)
+        return self.encode_text(self.tokenize(list(uniq)))[index]
+
+    def fuse(self, v: torch.Tensor, l: torch.Tensor) -> torch.Tensor:
+        """FiLM on L2-normalised CLIP features (their scale is arbitrary) -> (B, E)."""
+        return self.film(F.normalize(v, dim=-1), F.normalize(l, dim=-1))
+
+    def action_embedding(self, pixels: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
+        """A = MLP(FiLM(f_v(V), f_l(L))): (B, 3, S, S), (B, L) -> (B, E), not normalised."""
+        return self.adapter(self.fuse(self.encode_image(pixels), self.encode_text(tokens)))
+
+    def primitive_logits(self, A: torch.Tensor) -> dict[str, torch.Tensor]:
+        return {n: head(A) for n, head in self.heads.items()}
+
+    def predict_actions(self, A: torch.Tensor) -> torch.Tensor:           # (B, E) -> (B, K, 7)
+        return self.action_head(A).view(A.shape[0], self.cfg.chunk, 7)
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        return [p for p in self.parameters() if p.requires_grad]
+
+
+def count_parameters(model: nn.Module) -> dict[str, int]:
+    total = sum(p.numel() for p in model.parameters())
+    trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    return {"total": total, "trainable": trainable}

@@ -1,0 +1,38 @@
+"""Shared fixture factories. Heavy objects (the tiny model) are built once per session."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+
+
+def make_actions(n: int, seed: int = 0, scale_t: float = 0.03, scale_r: float = 0.3) -> np.ndarray:
+    """(n, 7) canonical actions spread over the default bins."""
+    rng = np.random.default_rng(seed)
+    a = np.empty((n, 7))
+    a[:, :3] = rng.uniform(-scale_t, scale_t, (n, 3))
+    a[:, 3:6] = rng.uniform(-scale_r, scale_r, (n, 3))
+    a[:, 6] = rng.integers(0, 2, n)
+    return a
+
+
+@pytest.fixture
+def actions_factory():
+    return make_actions
+
+
+@pytest.fixture(scope="session")
+def tiny_model():
+    import torch
+
+    from lada.model import LadaModel, ModelConfig
+
+    torch.manual_seed(0)
+    return LadaModel(ModelConfig(chunk=4))

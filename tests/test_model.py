@@ -1,0 +1,63 @@
+import pytest
+import torch
+
+from lada.losses import AdaptiveWeights, dual_path_contrastive, imitation_loss
+from lada.model import LadaModel, ModelConfig, count_parameters
+from lada.primitives import decompose, describe
+from lada.soft_labels import soft_label_matrix
+
+
+def _batch(model, n=8, seed=0):
+    from tests.conftest import make_actions
+
+    g = torch.Generator().manual_seed(seed)
+    images = torch.randint(0, 256, (n, 64, 64, 3), dtype=torch.uint8, generator=g)
+    actions = make_actions(n, seed=seed)
+    p = decompose(actions, model.spec)
+    return images, ["pick up the bowl"] * (n // 2) + ["open the drawer"] * (n - n // 2), p, describe(p, model.spec)
+
+
+def test_shapes(tiny_model):
+    m = tiny_model
+    images, instr, p, desc = _batch(m)
+    pixels = m.preprocess(images)
+    assert pixels.shape == (8, 3, m.image_size, m.image_size) and pixels.dtype == torch.float32
+    A = m.action_embedding(pixels, m.tokenize(instr))
+    assert A.shape == (8, m.embed_dim)
+    logits = m.primitive_logits(A)
+    assert {k: v.shape[1] for k, v in logits.items()} == m.spec.sizes()
+    assert m.predict_actions(A).shape == (8, 4, 7)
+    P = m.encode_descriptions(desc)
+    assert P.shape == (8, m.embed_dim)
+    # de-duplicated encoding gives the same rows as encoding every string
+    torch.testing.assert_close(P, m.encode_text(m.tokenize(desc)), atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="uint8"):
+        m.preprocess(images.float())
+
+
+def test_full_objective_reaches_every_trainable_parameter():
+    torch.manual_seed(0)
+    m = LadaModel(ModelConfig(chunk=2))
+    images, instr, p, desc = _batch(m, n=6, seed=1)
+    A = m.action_embedding(m.preprocess(images), m.tokenize(instr))
+    P = m.encode_descriptions(desc)
+    ids = {k: torch.as_tensor(v, dtype=torch.long) for k, v in p._asdict().items()}
+    S = soft_label_matrix(ids["translation"], ids["rotation"], ids["gripper"], weights=(1, 1, 1))
+    cl = dual_path_contrastive(A, P, S, temperature=0.07, lam=1.0)["L_CL"]
+    il = imitation_loss(m.primitive_logits(A), ids)
+    w_il, w_cl = AdaptiveWeights(10).update(il.item(), cl.item())
+    ft = (m.predict_actions(A) ** 2).mean()        # the action head joins in fine-tuning
+    (w_cl * cl + w_il * il + ft).backward()
+    missing = [n for n, q in m.named_parameters() if q.requires_grad and (q.grad is None or not q.grad.abs().sum() > 0)]
+    # the text encoder's logit_scale is not used by LaDA's objective (τ is a fixed hyper-parameter)
+    assert [n for n in missing if n != "clip.logit_scale"] == []
+
+
+def test_freeze_options():
+    m = LadaModel(ModelConfig(freeze="vision"))
+    assert not any(q.requires_grad for n, q in m.clip.named_parameters() if n.startswith("visual."))
+    assert any(q.requires_grad for n, q in m.clip.named_parameters() if not n.startswith("visual."))
+    c = count_parameters(m)
+    assert 0 < c["trainable"] < c["total"]
+    with pytest.raises(ValueError, match="freeze"):
+        ModelConfig(freeze="half")
