@@ -153,53 +153,64 @@ class Primitives(NamedTuple):
 
 
 def validate_actions(actions: np.ndarray) -> np.ndarray:
-    """(N, 7) finite float64, or a ValueError naming the first bad row."""
+    """(N, 7) finite float32/float64 (no copy when it already is), or a ValueError naming the
+    first bad row."""
     a = np.asarray(actions)
     if a.ndim != 2 or a.shape[1] != 7:
         raise ValueError(f"actions must have shape (N, 7), got {a.shape}")
-    a = a.astype(np.float64, copy=False)
-    bad = ~np.isfinite(a).all(axis=1)
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise ValueError(f"non-finite action at row {i}: {a[i].tolist()} ({int(bad.sum())} bad rows)")
+    if a.dtype not in (np.float32, np.float64):
+        a = a.astype(np.float64)
+    # a row sum is non-finite iff a value is (or, rarely, finite values overflow): check the
+    # (N,) sums first and look at the (N, 7) values only when something is flagged
+    rowsum = a.sum(axis=1)
+    if not np.isfinite(rowsum).all():
+        bad = ~np.isfinite(a).all(axis=1)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"non-finite action at row {i}: {a[i].tolist()} ({int(bad.sum())} bad rows)")
     return a
 
 
-def _direction_ids(v: np.ndarray, dirs: np.ndarray, scheme: str, ratio: float) -> np.ndarray:
-    """(N, 3) vectors -> (N,) index into ``dirs``."""
-    if scheme == "axes6":
-        axis = np.abs(v).argmax(axis=1)
-        neg = v[np.arange(len(v)), axis] < 0
-        return axis * 2 + neg
+def _axes6(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Columns (N,) ×3 -> (direction index (N,) = 2·axis + [negative], distance (N,)).
+    Ties go to the first axis, like argmax. Works column-wise: no (N, 3) temporaries."""
+    ax, ay, az = np.abs(x), np.abs(y), np.abs(z)
+    m = np.maximum(np.maximum(ax, ay), az)
+    is_x, is_y = ax >= m, ay >= m
+    axis = np.where(is_x, 0, np.where(is_y, 1, 2))
+    comp = np.where(is_x, x, np.where(is_y, y, z))
+    return axis * 2 + (comp < 0), m
+
+
+def _grid(v: np.ndarray, dirs: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) -> (index into the 26 sign-pattern directions (N,), projection on it (N,))."""
     mag = np.abs(v)
     keep = mag >= ratio * mag.max(axis=1, keepdims=True)
     pattern = np.where(keep, np.sign(v), 0.0)
-    # dirs are unit vectors of sign patterns: the pattern's own direction scores highest
-    return (pattern @ dirs.T).argmax(axis=1)
+    d = (pattern @ dirs.T).argmax(axis=1)     # a pattern's own unit direction scores highest
+    return d, np.einsum("nk,nk->n", v, dirs[d])
 
 
-def _bin(mag: np.ndarray, dz: float, edges: tuple[float, ...]) -> np.ndarray:
-    """Magnitude bin (N,), or -1 inside the dead zone. Left-closed: [lo, hi)."""
-    b = np.minimum(np.searchsorted(np.asarray(edges), mag, side="right"), len(edges) - 1)
-    return np.where(mag < dz, -1, b)
-
-
-def _encode(v: np.ndarray, dirs: np.ndarray, scheme: str, ratio: float, dz: float,
+def _encode(a: np.ndarray, cols: slice, dirs: np.ndarray, scheme: str, ratio: float, dz: float,
             edges: tuple[float, ...]) -> np.ndarray:
-    d = _direction_ids(v, dirs, scheme, ratio)
-    dist = np.einsum("nk,nk->n", v, dirs[d])        # projection on the chosen direction (>= 0)
-    b = _bin(dist, dz, edges)
-    return np.where(b < 0, 0, 1 + d * len(edges) + b).astype(np.int16)
+    """Columns ``cols`` of (N, 7) -> (N,) int16 ids; 0 inside the dead zone, bins left-closed."""
+    if scheme == "axes6":
+        d, dist = _axes6(a[:, cols.start], a[:, cols.start + 1], a[:, cols.start + 2])
+    else:
+        d, dist = _grid(a[:, cols], dirs, ratio)
+    b = np.minimum(np.searchsorted(np.asarray(edges, dtype=a.dtype), dist, side="right"), len(edges) - 1)
+    return np.where(dist < dz, 0, 1 + d * len(edges) + b).astype(np.int16)
 
 
 def decompose(actions: np.ndarray, spec: PrimitiveSpec | None = None) -> Primitives:
     """(N, 7) canonical actions -> Primitives of (N,) int16 ids."""
     spec = spec or PrimitiveSpec()
     a = validate_actions(actions)
-    t = _encode(a[:, :3], spec._tdirs, spec.translation_scheme, spec.grid_ratio,
+    t = _encode(a, slice(0, 3), spec._tdirs, spec.translation_scheme, spec.grid_ratio,
                 spec.translation_deadzone, spec.translation_edges)
-    r = _encode(np.degrees(a[:, 3:6]), spec._rdirs, spec.rotation_scheme, spec.grid_ratio,
-                spec.rotation_deadzone, spec.rotation_edges)
+    # compare radians against edges converted once, instead of converting every action
+    r = _encode(a, slice(3, 6), spec._rdirs, spec.rotation_scheme, spec.grid_ratio,
+                float(np.radians(spec.rotation_deadzone)), tuple(np.radians(spec.rotation_edges)))
     g = (a[:, 6] > spec.gripper_threshold).astype(np.int16)
     return Primitives(t, r, g)
 

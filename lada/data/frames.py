@@ -1,0 +1,355 @@
+"""Parquet frames (one row per step) and the torch datasets that stream them to training.
+
+``FRAMES_SCHEMA`` is what `lada ingest` writes; `lada label` appends ``LABEL_FIELDS``. Every row
+group holds whole episodes (rows in step order), so a loader reading one row group sees each
+episode's neighbouring steps: the previous gripper of :class:`PretrainDataset` and the next-K
+action chunk of :class:`FinetuneDataset` are computed inside a row group.
+
+Both datasets are ``IterableDataset``s that split row groups over DataLoader workers and DDP
+ranks (``rank/world_size``), shuffle through a bounded buffer of undecoded rows, decode images
+in the worker, and are deterministic for a (seed, epoch, world size, workers). The held-out split
+is by episode: ``hash(episode_id) < heldout_fraction`` (blake2b, independent of the seed).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import itertools
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+import torch
+from torch.utils.data import IterableDataset, get_worker_info
+
+FRAMES_SCHEMA = pa.schema([
+    pa.field("dataset", pa.string(), nullable=False),
+    pa.field("episode_id", pa.string(), nullable=False),
+    pa.field("step", pa.int32(), nullable=False),
+    pa.field("is_first", pa.bool_(), nullable=False),
+    pa.field("is_last", pa.bool_(), nullable=False),
+    pa.field("instruction", pa.string(), nullable=False),
+    pa.field("image", pa.binary(), nullable=False),          # encoded JPEG/PNG bytes
+    pa.field("wrist_image", pa.binary(), nullable=True),
+    pa.field("state", pa.list_(pa.float32()), nullable=True),
+    pa.field("action", pa.list_(pa.float32(), 7), nullable=False),   # canonical
+    pa.field("raw_action", pa.list_(pa.float32()), nullable=False),  # as stored in the source
+])
+LABEL_FIELDS = [
+    pa.field("translation", pa.int16(), nullable=False),
+    pa.field("rotation", pa.int16(), nullable=False),
+    pa.field("gripper", pa.int16(), nullable=False),
+    pa.field("description", pa.string(), nullable=False),
+]
+LABELLED_SCHEMA = pa.schema(list(FRAMES_SCHEMA) + LABEL_FIELDS)
+SPLITS = ("train", "heldout")
+
+
+def part_files(directory: str | Path) -> list[Path]:
+    """The sorted ``part-*.parquet`` files of a frames directory (error naming it if none)."""
+    files = sorted(Path(directory).glob("part-*.parquet"))
+    if not files:
+        raise FileNotFoundError(f"{directory}: no part-*.parquet files (run `lada ingest` / `lada label`)")
+    return files
+
+
+def heldout_mask(episode_ids: np.ndarray | list[str], fraction: float) -> np.ndarray:
+    """(N,) bool: True where the episode belongs to the held-out split (hash < fraction)."""
+    ids = np.asarray(episode_ids, dtype=object)
+    uniq, inv = np.unique(ids, return_inverse=True)
+    h = np.array([int.from_bytes(hashlib.blake2b(str(u).encode(), digest_size=8).digest(), "little")
+                  for u in uniq], dtype=np.float64) / 2.0 ** 64
+    return (h < fraction)[inv]
+
+
+def decode_resize(data: bytes, size: int) -> torch.Tensor:
+    """Encoded image bytes -> (size, size, 3) uint8 tensor."""
+    from PIL import Image
+
+    with Image.open(io.BytesIO(data)) as im:
+        im = im.convert("RGB")
+        if im.size != (size, size):
+            im = im.resize((size, size), Image.BILINEAR)
+        return torch.from_numpy(np.asarray(im).copy())
+
+
+def collate(batch: list[dict[str, Any]]) -> dict[str, Any]:
+    """Stack tensors to (B, ...), keep strings as lists."""
+    if not batch:
+        raise ValueError("cannot collate an empty batch")
+    out: dict[str, Any] = {}
+    for k, v in batch[0].items():
+        vals = [b[k] for b in batch]
+        out[k] = torch.stack(vals) if isinstance(v, torch.Tensor) else vals
+    return out
+
+
+class _FrameStream(IterableDataset):
+    """Shared machinery: row-group assignment, split filter, bounded shuffle buffer."""
+
+    columns: tuple[str, ...] = ()
+
+    def __init__(self, sources: dict[str, str], image_size: int, seed: int, split: str,
+                 heldout_fraction: float, shuffle_buffer: int, rank: int, world_size: int) -> None:
+        super().__init__()
+        if not sources:
+            raise ValueError("sources must name at least one frames directory")
+        if split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+        if not 0.0 <= heldout_fraction < 1.0:
+            raise ValueError(f"heldout_fraction must be in [0, 1), got {heldout_fraction}")
+        if image_size <= 0 or shuffle_buffer < 1 or not 0 <= rank < world_size:
+            raise ValueError(f"bad image_size/shuffle_buffer/rank: {image_size}, {shuffle_buffer}, "
+                             f"{rank}/{world_size}")
+        self.sources, self.image_size, self.seed, self.split = dict(sources), image_size, seed, split
+        self.heldout_fraction, self.shuffle_buffer = heldout_fraction, shuffle_buffer
+        self.rank, self.world_size, self.epoch = rank, world_size, 0
+        self.units: dict[str, list[tuple]] = {}
+        for name, d in self.sources.items():
+            units = []
+            for f in part_files(d):
+                pf = pq.ParquetFile(f)
+                meta = pf.metadata
+                missing = set(self.columns) - set(pf.schema_arrow.names)
+                if missing:
+                    raise ValueError(f"{f}: missing columns {sorted(missing)} (source {name!r}; "
+                                     f"labelled frames from `lada label` are needed)")
+                units += [(name, str(f), i, meta.row_group(i).num_rows) for i in range(meta.num_row_groups)]
+            self.units[name] = units
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    # -- worker share
+    def _worker(self) -> tuple[int, int]:
+        info = get_worker_info()
+        wid, nw = (info.id, info.num_workers) if info is not None else (0, 1)
+        return self.rank * nw + wid, self.world_size * nw
+
+    def _my_units(self, name: str, gid: int, total: int, cycle: int = 0
+                  ) -> list[tuple[tuple, int, int]]:
+        """This worker's (unit, row stride offset, stride) list for one source. The order comes
+        from (seed, epoch, source, cycle) only, so all workers agree on it and take disjoint
+        shares. With fewer row groups than workers every worker reads them all and keeps every
+        ``total``-th row, so no worker is left without data."""
+        units = self.units[name]
+        tag = int.from_bytes(hashlib.blake2b(name.encode(), digest_size=4).digest(), "little")
+        order = np.random.default_rng([self.seed, self.epoch, tag, cycle]).permutation(len(units))
+        if len(units) >= total:
+            return [(units[i], 0, 1) for i in order[gid::total]]
+        return [(units[i], gid, total) for i in order]
+
+    def _rows(self, unit: tuple, offset: int, stride: int) -> list[dict]:
+        name, file, rg, _ = unit
+        table = pq.ParquetFile(file).read_row_group(rg, columns=list(self.columns))
+        keep = heldout_mask(table.column("episode_id").to_numpy(zero_copy_only=False),
+                            self.heldout_fraction)
+        if self.split == "train":
+            keep = ~keep
+        keep &= self._filter(name, table)
+        rows = self._records(name, table, keep)
+        return rows[offset::stride] if stride > 1 else rows
+
+    def _filter(self, name: str, table: pa.Table) -> np.ndarray:
+        return np.ones(table.num_rows, dtype=bool)
+
+    def _records(self, name: str, table: pa.Table, keep: np.ndarray) -> list[dict]:
+        raise NotImplementedError
+
+    def _finish(self, rec: dict) -> dict:
+        rec = dict(rec)
+        rec["image"] = decode_resize(rec["image"], self.image_size)
+        return rec
+
+    def _stream(self, rng: np.random.Generator, gid: int, total: int) -> Iterator[dict]:
+        raise NotImplementedError
+
+    def __iter__(self) -> Iterator[dict]:
+        gid, total = self._worker()
+        rng = np.random.default_rng([self.seed, self.epoch, gid, total])
+        buf: list[dict] = []
+        for rec in self._stream(rng, gid, total):
+            if len(buf) < self.shuffle_buffer:
+                buf.append(rec)
+                continue
+            j = int(rng.integers(len(buf)))
+            out, buf[j] = buf[j], rec
+            yield self._finish(out)
+        for j in rng.permutation(len(buf)):
+            yield self._finish(buf[j])
+
+    def _source_stream(self, name: str, gid: int, total: int, cycle: bool) -> Iterator[dict]:
+        for n in itertools.count():
+            got = False
+            for unit, off, stride in self._my_units(name, gid, total, n):
+                rows = self._rows(unit, off, stride)
+                got = got or bool(rows)
+                yield from rows
+            if not cycle or not got:
+                return
+
+
+class PretrainDataset(_FrameStream):
+    """Labelled frames of a weighted mixture for pretraining.
+
+    Yields dicts: ``image`` uint8 (S, S, 3), ``instruction`` / ``description`` str,
+    ``translation`` / ``rotation`` / ``gripper`` int64 scalars, ``action`` float32 (7,) canonical,
+    ``prev_gripper`` float32 scalar (previous step's canonical gripper, the current one at step 0).
+
+    With ``weights`` (train split) each draw picks a source with probability ∝ weight (sources
+    that run out restart in a new order) and an epoch has as many draws as this worker's share of
+    rows; without weights (or on the held-out split) every row comes once per epoch.
+    """
+
+    columns = ("episode_id", "step", "image", "instruction", "description", "translation",
+               "rotation", "gripper", "action")
+
+    def __init__(self, sources: dict[str, str], weights: dict[str, float] | None = None,
+                 image_size: int = 128, seed: int = 0, shuffle_buffer: int = 2048,
+                 split: str = "train", heldout_fraction: float = 0.05, rank: int = 0,
+                 world_size: int = 1) -> None:
+        super().__init__(sources, image_size, seed, split, heldout_fraction, shuffle_buffer,
+                         rank, world_size)
+        if weights is not None:
+            unknown = set(weights) - set(self.sources)
+            missing = set(self.sources) - set(weights)
+            if unknown or missing:
+                raise ValueError(f"weights must name exactly the sources; unknown {sorted(unknown)}, "
+                                 f"missing {sorted(missing)}")
+            if any(w < 0 for w in weights.values()) or sum(weights.values()) <= 0:
+                raise ValueError(f"weights must be >= 0 with a positive sum, got {weights}")
+        self.weights = dict(weights) if weights is not None else None
+
+    def _records(self, name: str, table: pa.Table, keep: np.ndarray) -> list[dict]:
+        action = np.asarray(table.column("action").combine_chunks().flatten(), dtype=np.float32).reshape(-1, 7)
+        step = table.column("step").to_numpy()
+        prev = np.empty(len(action), dtype=np.float32)
+        prev[1:] = action[:-1, 6]
+        prev[0] = action[0, 6] if len(action) else 0.0
+        prev = np.where(step == 0, action[:, 6], prev)       # rows are in step order per episode
+        idx = np.flatnonzero(keep)
+        cols = {c: table.column(c).to_numpy(zero_copy_only=False)[idx]
+                for c in ("image", "instruction", "description")}
+        ids = {c: table.column(c).to_numpy().astype(np.int64)[idx] for c in ("translation", "rotation", "gripper")}
+        act, pg = action[idx], prev[idx]
+        return [{"image": cols["image"][k], "instruction": cols["instruction"][k],
+                 "description": cols["description"][k],
+                 "translation": torch.tensor(ids["translation"][k]),
+                 "rotation": torch.tensor(ids["rotation"][k]),
+                 "gripper": torch.tensor(ids["gripper"][k]),
+                 "action": torch.from_numpy(act[k].copy()), "prev_gripper": torch.tensor(pg[k])}
+                for k in range(len(idx))]
+
+    def _stream(self, rng: np.random.Generator, gid: int, total: int) -> Iterator[dict]:
+        names = sorted(self.sources)
+        if self.weights is None or self.split == "heldout":
+            units = [u for n in names for u in self._my_units(n, gid, total)]
+            for j in rng.permutation(len(units)):
+                yield from self._rows(*units[j])
+            return
+        frac = 1.0 - self.heldout_fraction
+        # this worker's expected number of rows in the split (row-group metadata, before filters)
+        share = int(round(frac * sum(u[3] / stride for n in names
+                                     for u, _, stride in self._my_units(n, gid, total))))
+        active = [n for n in names if self.weights[n] > 0]
+        p = np.array([self.weights[n] for n in active], dtype=np.float64)
+        p /= p.sum()
+        streams = {n: self._source_stream(n, gid, total, cycle=True) for n in active}
+        for _ in range(share):
+            if not streams:
+                return
+            k = int(rng.choice(len(active), p=p))
+            rec = next(streams[active[k]], None)
+            if rec is None:                      # a source with no rows in this split: drop it
+                streams.pop(active[k])
+                keep = [i for i, n in enumerate(active) if n in streams]
+                active = [active[i] for i in keep]
+                p = p[keep] / p[keep].sum() if keep else p[:0]
+                continue
+            yield rec
+
+
+class FinetuneDataset(_FrameStream):
+    """Frames with their next ``chunk`` actions for fine-tuning.
+
+    Yields ``image`` uint8 (S, S, 3), ``instruction`` str, ``actions`` float32 (K, 7) canonical
+    (this step's action and the next K-1; past the episode's end the last action repeats and
+    ``mask`` bool (K,) is False). ``task_ratio`` keeps round(r·n) of an instruction's n training
+    episodes, chosen by ``seed``; ``instructions`` keeps only those instructions.
+    """
+
+    columns = ("episode_id", "step", "is_last", "image", "instruction", "action")
+
+    def __init__(self, sources: dict[str, str], image_size: int = 128, chunk: int = 8, seed: int = 0,
+                 split: str = "train", heldout_fraction: float = 0.05,
+                 task_ratio: dict[str, float] | None = None, instructions: list[str] | None = None,
+                 shuffle_buffer: int = 2048, rank: int = 0, world_size: int = 1) -> None:
+        super().__init__(sources, image_size, seed, split, heldout_fraction, shuffle_buffer,
+                         rank, world_size)
+        if chunk < 1:
+            raise ValueError(f"chunk must be >= 1, got {chunk}")
+        for instr, r in (task_ratio or {}).items():
+            if not 0.0 <= r <= 1.0:
+                raise ValueError(f"task_ratio[{instr!r}] must be in [0, 1], got {r}")
+        self.chunk, self.task_ratio = chunk, dict(task_ratio or {})
+        self.instructions = set(instructions) if instructions is not None else None
+        self.dropped = self._dropped_episodes() if self.task_ratio and split == "train" else set()
+
+    def _dropped_episodes(self) -> set[str]:
+        """Training episodes removed by ``task_ratio`` (exact counts, seeded choice)."""
+        per_task: dict[str, set[str]] = {}
+        for name, d in sorted(self.sources.items()):
+            for f in part_files(d):
+                t = pq.read_table(f, columns=["episode_id", "instruction", "step"])
+                first = t.filter(pc.equal(t.column("step"), 0))
+                eids = first.column("episode_id").to_numpy(zero_copy_only=False)
+                instr = first.column("instruction").to_numpy(zero_copy_only=False)
+                train = ~heldout_mask(eids, self.heldout_fraction) if len(eids) else np.zeros(0, bool)
+                for e, i in zip(eids[train], instr[train]):
+                    if i in self.task_ratio:
+                        per_task.setdefault(i, set()).add(e)
+        dropped: set[str] = set()
+        for instr in sorted(per_task):
+            eps = sorted(per_task[instr])
+            rng = np.random.default_rng([self.seed, *hashlib.blake2b(instr.encode(), digest_size=4).digest()])
+            keep = int(round(self.task_ratio[instr] * len(eps)))
+            dropped.update(eps[i] for i in rng.permutation(len(eps))[keep:])
+        return dropped
+
+    def _filter(self, name: str, table: pa.Table) -> np.ndarray:
+        keep = np.ones(table.num_rows, dtype=bool)
+        if self.instructions is not None:
+            instr = table.column("instruction").to_numpy(zero_copy_only=False)
+            keep &= np.isin(instr, list(self.instructions))
+        if self.dropped:
+            eids = table.column("episode_id").to_numpy(zero_copy_only=False)
+            keep &= ~np.isin(eids, list(self.dropped))
+        return keep
+
+    def _records(self, name: str, table: pa.Table, keep: np.ndarray) -> list[dict]:
+        n = table.num_rows
+        action = np.asarray(table.column("action").combine_chunks().flatten(), dtype=np.float32).reshape(n, 7)
+        is_last = table.column("is_last").to_numpy(zero_copy_only=False).astype(bool)
+        # index of each row's episode end: the next is_last at or after it
+        last_pos = np.flatnonzero(is_last)
+        end = last_pos[np.minimum(np.searchsorted(last_pos, np.arange(n)), len(last_pos) - 1)] \
+            if len(last_pos) else np.full(n, n - 1)
+        end = np.where(end < np.arange(n), n - 1, end)
+        want = np.arange(n)[:, None] + np.arange(self.chunk)[None, :]
+        mask = want <= end[:, None]
+        chunks = action[np.minimum(want, end[:, None])]              # (n, K, 7)
+        idx = np.flatnonzero(keep)
+        images = table.column("image").to_numpy(zero_copy_only=False)
+        instr = table.column("instruction").to_numpy(zero_copy_only=False)
+        return [{"image": images[k], "instruction": instr[k],
+                 "actions": torch.from_numpy(chunks[k].copy()), "mask": torch.from_numpy(mask[k].copy())}
+                for k in idx]
+
+    def _stream(self, rng: np.random.Generator, gid: int, total: int) -> Iterator[dict]:
+        units = [u for n in sorted(self.sources) for u in self._my_units(n, gid, total)]
+        for j in rng.permutation(len(units)):
+            yield from self._rows(*units[j])

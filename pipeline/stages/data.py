@@ -1,0 +1,72 @@
+"""Data stages: `lada ingest` (RLDS -> Parquet frames) and `lada label` (primitive columns)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+
+def _params_section(name: str) -> dict:
+    """The ``name`` section of params.yaml (+ overlay); empty when there is no params file."""
+    from pipeline.params import load_params
+
+    try:
+        return dict(load_params().get(name) or {})
+    except FileNotFoundError:
+        return {}
+
+
+def ingest(
+    source: Path = typer.Option(..., help="TFDS version directory <root>/<dataset>/<version>"),
+    dataset: str = typer.Option(..., help="registry entry name (see lada/data/oxe_registry.yaml)"),
+    out: Path = typer.Option(..., help="output frames directory"),
+    entry: Optional[Path] = typer.Option(None, help="custom entry YAML (same fields as a registry entry)"),
+    name: Optional[str] = typer.Option(None, help="value of the `dataset` column (default: the entry name)"),
+    image_size: Optional[int] = typer.Option(None, help="square resize (default: params ingest.image_size, else keep)"),
+    max_episodes: Optional[int] = typer.Option(None, help="stop after this many source records"),
+) -> None:
+    """Ingest one RLDS/TFDS dataset into FRAMES_SCHEMA Parquet with a manifest and a quarantine."""
+    from lada.data.ingest import IngestConfig, ingest as run
+    from lada.data.oxe import get_entry, load_entry
+    from lada.data.rlds import RldsError
+
+    params = _params_section("ingest")
+    if image_size is not None:
+        params["image_size"] = image_size
+    if max_episodes is not None:
+        params["max_episodes"] = max_episodes
+    try:
+        cfg = IngestConfig.from_params(params)
+        spec = load_entry(entry) if entry is not None else get_entry(dataset)
+        if entry is not None and spec.name != dataset:
+            spec = type(spec).from_dict(dataset, {**spec.__dict__, "name": dataset})
+        manifest = run(source, spec, out, dataset=name, cfg=cfg)
+    except (RldsError, KeyError, ValueError, FileNotFoundError) as e:
+        typer.echo(f"ingest failed: {e}", err=True)
+        raise typer.Exit(code=2) from e
+    typer.echo(f"{manifest['dataset']}: {manifest['episodes_written']}/{manifest['episodes_in']} episodes, "
+               f"{manifest['frames_written']} frames written, {manifest['episodes_quarantined']} "
+               f"quarantined -> {out}")
+
+
+def label(
+    frames: Path = typer.Option(..., help="frames directory written by `lada ingest`"),
+    out: Path = typer.Option(..., help="output directory for labelled frames"),
+    no_figure: bool = typer.Option(False, "--no-figure", help="skip the PNG histogram"),
+) -> None:
+    """Add translation/rotation/gripper ids and descriptions (params section `primitives`)."""
+    from lada.data.label import label_frames
+    from lada.primitives import PrimitiveSpec
+
+    try:
+        spec = PrimitiveSpec.from_params(_params_section("primitives"))
+        manifest = label_frames(frames, out, spec, figure=not no_figure)
+    except (ValueError, FileNotFoundError) as e:
+        typer.echo(f"label failed: {e}", err=True)
+        raise typer.Exit(code=2) from e
+    typer.echo(f"labelled {manifest['rows']} frames in {len(manifest['parts'])} parts -> {out}")
+
+
+COMMANDS = {"ingest": ingest, "label": label}
