@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import io
 import json
 from pathlib import Path
@@ -30,6 +31,17 @@ def write(tmp: Path, eps: list[dict], encoding: str = "png", per_shard: int = 2)
         for ep in eps:
             w.write_episode(ep)
     return tmp / "toy" / "1.0.0"
+
+
+def tfrecord_writer():
+    """The `tfrecord` package's TFRecordWriter. Its example_pb2 and TensorFlow's feature_pb2 register
+    the same protobuf names globally and cannot share a process, so where TensorFlow is installed
+    these tests give way to the `tensorflow`-marked ones (which read tf.io.TFRecordWriter output)."""
+    if importlib.util.find_spec("tensorflow") is not None:
+        pytest.skip("tfrecord package and tensorflow cannot share a process (duplicate protobuf symbols)")
+    from tfrecord import TFRecordWriter
+
+    return TFRecordWriter
 
 
 @pytest.fixture()
@@ -144,7 +156,7 @@ def test_corrupt_length_header_reports_rest_of_file(tmp_path, episodes):
 
 
 def test_reads_files_written_by_tfrecord_package(tmp_path, episodes):
-    from tfrecord import TFRecordWriter
+    TFRecordWriter = tfrecord_writer()
 
     vdir = write(tmp_path, episodes[:1], "png")      # metadata from our writer
     shard = open_dataset(vdir).shards[0]
@@ -176,7 +188,7 @@ def test_reads_files_written_by_tfrecord_package(tmp_path, episodes):
 
 
 def test_framing_matches_tfrecord_package(tmp_path):
-    from tfrecord import TFRecordWriter
+    TFRecordWriter = tfrecord_writer()
 
     path = tmp_path / "x.tfrecord"
     w = TFRecordWriter(str(path))
@@ -224,14 +236,69 @@ def test_writer_validates_shapes(tmp_path, episodes):
 
 @pytest.mark.tensorflow
 def test_tensorflow_datasets_reads_our_files(tmp_path, episodes):
+    """TFDS's own builder loads what RldsWriter wrote: every step of every episode matches."""
     tfds = pytest.importorskip("tensorflow_datasets")
     vdir = write(tmp_path, episodes, "png")
     builder = tfds.builder_from_directory(str(vdir))
-    ds = builder.as_dataset(split="train")
-    got = list(ds.as_numpy_iterator())
+    assert builder.info.splits["train"].num_examples == len(episodes)
+    assert builder.info.features["steps"]["observation"]["image"].shape == (32, 32, 3)
+    # nested `steps` datasets: tfds.as_numpy turns them into iterables of per-step dicts
+    got = list(tfds.as_numpy(builder.as_dataset(split="train")))
     assert len(got) == len(episodes)
-    steps = list(got[0]["steps"].as_numpy_iterator()) if hasattr(got[0]["steps"], "as_numpy_iterator") \
-        else got[0]["steps"]
-    first = steps[0] if isinstance(steps, list) else {k: v[0] for k, v in steps.items()}
-    assert np.array_equal(first["observation"]["image"], episodes[0]["steps"]["observation"]["image"][0])
-    assert np.allclose(first["action"], episodes[0]["steps"]["action"][0])
+    for ep, out in zip(episodes, got):      # one shard order, one record order: as written
+        steps = list(out["steps"])
+        T = len(ep["steps"]["action"])
+        assert len(steps) == T
+        for key in ("image", "wrist_image"):
+            img = np.stack([s["observation"][key] for s in steps])
+            assert img.dtype == np.uint8 and np.array_equal(img, ep["steps"]["observation"][key])
+        action = np.stack([s["action"] for s in steps])
+        assert action.dtype == np.float32 and np.array_equal(action, ep["steps"]["action"])
+        assert np.array_equal(np.stack([s["observation"]["state"] for s in steps]),
+                              ep["steps"]["observation"]["state"])
+        assert [s["language_instruction"].decode() for s in steps] == \
+            [ep["steps"]["language_instruction"]] * T
+        assert [bool(s["is_first"]) for s in steps] == [True] + [False] * (T - 1)
+        assert [bool(s["is_last"]) for s in steps] == [False] * (T - 1) + [True]
+        assert out["episode_metadata"]["file_path"].decode() == ep["episode_metadata"]["file_path"]
+
+
+@pytest.mark.tensorflow
+def test_reads_tf_io_tfrecordwriter_examples(tmp_path, episodes):
+    """Records framed by tf.io.TFRecordWriter holding tf.train.Example episodes read back exactly."""
+    tf = pytest.importorskip("tensorflow")
+    vdir = write(tmp_path, episodes[:1], "png")      # metadata from our writer, shard from TF
+    shard = open_dataset(vdir).shards[0]
+    rng = np.random.default_rng(5)
+    written = []
+    with tf.io.TFRecordWriter(str(shard)) as w:
+        for i in range(3):
+            T = 3 + i
+            img = rng.integers(0, 256, (T, 32, 32, 3), dtype=np.uint8)
+            act = rng.normal(size=(T, 7)).astype(np.float32)
+            png = [tf.io.encode_png(x).numpy() for x in img]
+
+            def feat(kind, values):
+                cls = {"bytes": tf.train.BytesList, "float": tf.train.FloatList,
+                       "int": tf.train.Int64List}[kind]
+                return tf.train.Feature(**{f"{kind}_list" if kind != "int" else "int64_list":
+                                           cls(value=values)})
+
+            f = {"steps/observation/image": feat("bytes", png),
+                 "steps/observation/wrist_image": feat("bytes", png),
+                 "steps/observation/state": feat("float", np.zeros(T * 8, np.float32)),
+                 "steps/action": feat("float", act.ravel()),
+                 "steps/language_instruction": feat("bytes", [f"stack cube {i}".encode()] * T),
+                 "steps/is_first": feat("int", [int(t == 0) for t in range(T)]),
+                 "steps/is_last": feat("int", [int(t == T - 1) for t in range(T)]),
+                 "episode_metadata/file_path": feat("bytes", [f"tf_{i}".encode()])}
+            w.write(tf.train.Example(features=tf.train.Features(feature=f)).SerializeToString())
+            written.append((img, act))
+    got = list(read_episodes(vdir))
+    assert [g.record_index for g in got] == [0, 1, 2]
+    for i, (g, (img, act)) in enumerate(zip(got, written)):
+        assert np.array_equal(g["steps/observation/image"], img)
+        assert np.array_equal(g["steps/action"], act)
+        assert g["steps/language_instruction"] == [f"stack cube {i}"] * len(act)
+        assert g["steps/is_last"].tolist() == [False] * (len(act) - 1) + [True]
+        assert g["episode_metadata/file_path"] == f"tf_{i}"
