@@ -1,0 +1,86 @@
+"""Evaluator throughput on LIBERO, three ratios measured in one run (CPU, MUJOCO_GL=egl).
+
+1. evaluator (constant policy, in-process) vs a bare ``env.step`` loop with the same renders (target >= 0.9)
+2. render on query with K=8 vs rendering every step (target >= 4x)
+3. 2 workers vs 1, episodes per second including worker start-up (target >= 1.7x; needs 2 idle cores)
+
+    MUJOCO_GL=egl .venv/bin/python benchmarks/rollout.py [--episodes 4] [--max-steps 40]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def bare_loop(env, task, episodes: int, max_steps: int, render_every: int) -> tuple[float, int, int]:
+    """Reset, wait, step a constant action, render every ``render_every`` steps -> (seconds, steps, renders)."""
+    wait = np.asarray(task.protocol.wait_action, dtype=np.float64)
+    steps = renders = 0
+    t0 = time.perf_counter()
+    for e in range(episodes):
+        env.reset(e)
+        for _ in range(task.protocol.num_wait_steps):
+            env.step(wait)
+        for t in range(max_steps):
+            if t % render_every == 0:
+                env.render()
+                renders += 1
+            env.step(wait)
+            steps += 1
+    return time.perf_counter() - t0, steps, renders
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--episodes", type=int, default=4)
+    ap.add_argument("--max-steps", type=int, default=40)
+    args = ap.parse_args()
+    from lada.sim.base import get_suite
+    from lada.sim.rollout import _LOCAL_CACHE, ConstantPolicy, evaluate
+
+    task = get_suite("libero_object")[0]
+    over = {"max_steps": args.max_steps, "action_chunk": 8}
+    proto = task.protocol.__class__(**{**task.protocol.__dict__, **over})
+    env = _LOCAL_CACHE.get(task, proto)        # the evaluator's own in-process env: same build, same renders
+    env.render()                                # warm the GL context out of the timings
+    n = args.episodes
+    res: dict[str, float] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        t_bare, steps, renders = bare_loop(env, task, n, args.max_steps, 8)
+        t0 = time.perf_counter()
+        evaluate(ConstantPolicy(), [task], over, workers=0, out_parquet=Path(tmp) / "w0.parquet", inits=list(range(n)))
+        t_eval = time.perf_counter() - t0
+        res["evaluator_vs_bare"] = t_bare / t_eval
+        res["bare_steps_per_s"] = steps / t_bare
+        res["bare_renders_per_s"] = renders / t_bare
+        t_every, steps_e, renders_e = bare_loop(env, task, max(1, n // 2), args.max_steps, 1)
+        t_query, _, _ = bare_loop(env, task, max(1, n // 2), args.max_steps, 8)
+        res["render_on_query_speedup"] = t_every / t_query
+        res["render_every_step_renders_per_s"] = renders_e / t_every
+        eps = {}
+        for w in (1, 2):
+            t0 = time.perf_counter()
+            evaluate(ConstantPolicy(), [task], over, workers=w, out_parquet=Path(tmp) / f"w{w}.parquet",
+                     inits=list(range(2 * n)))
+            eps[w] = 2 * n / (time.perf_counter() - t0)
+        res["episodes_per_s_1_worker"] = eps[1]
+        res["episodes_per_s_2_workers"] = eps[2]
+        res["two_vs_one_worker"] = eps[2] / eps[1]
+    res["cpu_count"] = os.cpu_count() or 0
+    res["load_avg_1min"] = os.getloadavg()[0]
+    print(json.dumps({k: round(v, 3) for k, v in res.items()}, indent=1))
+    for name, target in (("evaluator_vs_bare", 0.9), ("render_on_query_speedup", 4.0), ("two_vs_one_worker", 1.7)):
+        print(f"{name:26s} {res[name]:6.2f}  (target >= {target})  {'ok' if res[name] >= target else 'BELOW'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,314 @@
+"""Record-then-render demonstrations for any registered suite, written as TFDS-layout RLDS.
+
+Rendering dominates CPU cost, so generation has three resumable passes:
+
+1. **record**: the suite's scripted expert runs with no cameras; every step's flattened simulator
+   state, robot state and action is kept. Only episodes where the env's own success check fires
+   are saved (``<out>/states/<task>/<idx>.npz``); failures are counted in a small marker file
+   (``<idx>.failed.json``) so a resumed run does not redo them, and are never written as data.
+2. **render**: frames are rendered from the saved states every ``frame_stride`` steps through the
+   one render path (:mod:`lada.sim.render`), in parallel workers, and stored encoded
+   (``<out>/frames/<size>/<task>/<idx>.npz``). Re-rendering at 256² needs no expert.
+3. **write**: all rendered episodes become ``<out>/<suite>/<version>/`` via
+   :class:`lada.data.rlds.RldsWriter`. Actions are the env's OSC_POSE actions, unconverted.
+
+Demonstration episode ``idx`` starts from a fresh placement sampled by the env's own placement
+initializer with seed ``seed + idx`` when the env offers ``reset_random(seed)`` (LIBERO does), so
+training scenes are not the 50 evaluation init states; otherwise from init state ``idx``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import multiprocessing as mp
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from lada.sim.base import TaskSpec
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    per_task: int = 50                  # demonstration attempts per task
+    workers: int = 2
+    image_size: int = 128
+    wrist: bool = False
+    frame_stride: int = 1               # render (and keep) every k-th step
+    image_encoding: str = "jpeg"
+    jpeg_quality: int = 95
+    episodes_per_shard: int = 64
+    seed: int = 1000                    # demo idx uses seed + idx (evaluation uses init states, seed 7)
+    max_steps: int | None = None        # default: the task protocol's max_steps
+    reflections: bool = True
+    shadows: bool = True
+    version: str = "1.0.0"
+
+    def __post_init__(self) -> None:
+        if self.per_task <= 0 or self.workers < 0 or self.frame_stride <= 0:
+            raise ValueError(f"DemoConfig needs per_task > 0, workers >= 0, frame_stride > 0: {self}")
+        if self.image_encoding not in ("jpeg", "png"):
+            raise ValueError(f"DemoConfig.image_encoding must be jpeg or png, got {self.image_encoding!r}")
+
+    def render_options(self) -> dict[str, Any]:
+        return {"image_size": self.image_size, "wrist": self.wrist, "reflections": self.reflections,
+                "shadows": self.shadows}
+
+
+# ----------------------------------------------------------------------------- atomic files
+def _save_npz(path: Path, **arrays: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def _save_json(path: Path, obj: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
+def state_path(out: Path, task: TaskSpec, idx: int) -> Path:
+    return out / "states" / task.name / f"{idx:03d}.npz"
+
+
+def frames_path(out: Path, task: TaskSpec, idx: int, size: int) -> Path:
+    return out / "frames" / str(size) / task.name / f"{idx:03d}.npz"
+
+
+# ----------------------------------------------------------------------------- per-process env cache
+_ENV: dict[str, Any] = {"key": None, "env": None}
+
+
+def _env_for(task: TaskSpec, render_options: dict[str, Any]) -> Any:
+    from lada.sim.base import make_env
+
+    key = (task.suite, task.task_id, tuple(sorted(render_options.items())))
+    if _ENV["key"] != key:
+        if _ENV["env"] is not None:
+            _ENV["env"].close()
+        _ENV["env"], _ENV["key"] = make_env(task, **render_options), key
+    return _ENV["env"]
+
+
+def _reset(env: Any, idx: int, seed: int) -> None:
+    if hasattr(env, "reset_random"):
+        env.reset_random(seed + idx)
+    else:
+        env.reset(idx % env_num_inits(env))
+
+
+def env_num_inits(env: Any) -> int:
+    return int(getattr(env, "num_inits", None) or len(getattr(env, "init_states")))
+
+
+def run_expert(env: Any, expert: Any, task: TaskSpec, max_steps: int) -> dict[str, np.ndarray] | None:
+    """Run the expert from the env's current reset; ``None`` unless the env's success check fires.
+
+    Returns states (T, S) float64 (state *before* each action), robot_state (T, R) float32 and
+    actions (T, 7) float32; the episode ends at the first step whose ``done`` is true.
+    """
+    wait = np.asarray(task.protocol.wait_action, dtype=np.float64)
+    for _ in range(task.protocol.num_wait_steps):      # objects settle, as at evaluation
+        env.step(wait)
+    expert.reset(env)
+    states, robot, actions = [], [], []
+    for _ in range(max_steps):
+        states.append(env.get_state())
+        robot.append(env.robot_state() if hasattr(env, "robot_state") else np.zeros(0, np.float32))
+        a = np.asarray(expert.act(env), dtype=np.float64)
+        actions.append(a)
+        if env.step(a):
+            return {"states": np.stack(states), "robot_state": np.stack(robot).astype(np.float32),
+                    "actions": np.stack(actions).astype(np.float32)}
+    return None
+
+
+def _record_job(job: tuple[TaskSpec, int, DemoConfig, str]) -> tuple[str, int, bool]:
+    """Worker: record one demonstration (or its failure marker)."""
+    from lada.sim.base import make_expert
+
+    task, idx, cfg, out = job
+    env = _env_for(task, cfg.render_options())
+    _reset(env, idx, cfg.seed)
+    scene = env.get_scene() if hasattr(env, "get_scene") else np.zeros(0)
+    try:
+        ep = run_expert(env, make_expert(task), task, cfg.max_steps or task.protocol.max_steps)
+        reason = "no success within max_steps"
+    except Exception as e:          # an unstable episode is a failed demo, not a failed run
+        ep, reason = None, f"{type(e).__name__}: {e}"
+    path = state_path(Path(out), task, idx)
+    if ep is None:
+        _save_json(path.with_suffix(".failed.json"), {"task": task.name, "idx": idx, "reason": reason})
+        return task.name, idx, False
+    _save_npz(path, **ep, scene=scene, seed=np.int64(cfg.seed + idx), instruction=np.array(task.instruction))
+    return task.name, idx, True
+
+
+def _encode(frames: np.ndarray, encoding: str, quality: int) -> tuple[np.ndarray, np.ndarray]:
+    """(T, H, W, 3) uint8 -> encoded bytes concatenated (N,) uint8 and offsets (T+1,) int64 (no pickle)."""
+    from PIL import Image
+
+    blobs = []
+    for f in frames:
+        buf = io.BytesIO()
+        Image.fromarray(f).save(buf, format="JPEG" if encoding == "jpeg" else "PNG",
+                                **({"quality": quality} if encoding == "jpeg" else {}))
+        blobs.append(np.frombuffer(buf.getvalue(), dtype=np.uint8))
+    offsets = np.concatenate([[0], np.cumsum([len(b) for b in blobs])]).astype(np.int64)
+    return np.concatenate(blobs), offsets
+
+
+def _split(data: np.ndarray, offsets: np.ndarray) -> list[bytes]:
+    return [data[offsets[i]:offsets[i + 1]].tobytes() for i in range(len(offsets) - 1)]
+
+
+def _render_job(job: tuple[TaskSpec, int, DemoConfig, str]) -> tuple[str, int, bool]:
+    """Worker: render one saved demonstration's states every ``frame_stride`` steps."""
+    task, idx, cfg, out = job
+    env = _env_for(task, cfg.render_options())
+    with np.load(state_path(Path(out), task, idx), allow_pickle=False) as z:
+        states = z["states"][:: cfg.frame_stride]
+        if "scene" in z.files and hasattr(env, "set_scene"):
+            env.set_scene(z["scene"])            # fixture placements of that episode's reset
+    frames = {cam: [] for cam in ("image", "wrist_image")}
+    for s in states:
+        views = list(env.render_state(s).values())     # [agentview, (wrist)]
+        frames["image"].append(views[0])
+        if cfg.wrist:
+            frames["wrist_image"].append(views[1])
+    arrays: dict[str, np.ndarray] = {}
+    for key, fs in frames.items():
+        if fs:
+            arrays[f"{key}_bytes"], arrays[f"{key}_offsets"] = _encode(np.stack(fs), cfg.image_encoding,
+                                                                      cfg.jpeg_quality)
+    _save_npz(frames_path(Path(out), task, idx, cfg.image_size), **arrays)
+    return task.name, idx, True
+
+
+def _map(fn: Callable, jobs: list, workers: int, progress: Callable[[str, Any], None] | None,
+         stage: str) -> list:
+    if not jobs:
+        return []
+    results = []
+    if workers == 0:
+        for j in jobs:
+            results.append(fn(j))
+            if progress:
+                progress(stage, results[-1])
+        return results
+    # spawn: MuJoCo GL contexts do not survive fork; chunks keep one task per worker for env reuse.
+    with mp.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
+        for r in pool.imap_unordered(fn, jobs, chunksize=max(1, min(8, len(jobs) // (4 * workers) or 1))):
+            results.append(r)
+            if progress:
+                progress(stage, r)
+    return results
+
+
+def generate(suite: str, out: str | Path, cfg: DemoConfig = DemoConfig(), task_ids: list[int] | None = None,
+             progress: Callable[[str, Any], None] | None = None) -> dict[str, Any]:
+    """Generate (or resume) a suite's demonstrations under ``out``; returns a stats dict.
+
+    ``progress(stage, (task, idx, ok))`` is called per finished job, stage in record/render.
+    """
+    from lada.sim.base import get_suite
+
+    out = Path(out)
+    tasks = [t for t in get_suite(suite) if task_ids is None or t.task_id in task_ids]
+    if task_ids is not None and len(tasks) != len(set(task_ids)):
+        raise ValueError(f"{suite}: task ids {task_ids} not all in the suite")
+    rec_jobs = [(t, i, cfg, str(out)) for t in tasks for i in range(cfg.per_task)
+                if not state_path(out, t, i).exists() and not state_path(out, t, i).with_suffix(".failed.json").exists()]
+    _map(_record_job, rec_jobs, cfg.workers, progress, "record")
+    ok = [(t, i) for t in tasks for i in range(cfg.per_task) if state_path(out, t, i).exists()]
+    ren_jobs = [(t, i, cfg, str(out)) for t, i in ok if not frames_path(out, t, i, cfg.image_size).exists()]
+    _map(_render_job, ren_jobs, cfg.workers, progress, "render")
+    stats = write_rlds(suite, out, tasks, cfg)
+    _save_json(out / "demos_stats.json", stats)
+    return stats
+
+
+def write_rlds(suite: str, out: Path, tasks: list[TaskSpec], cfg: DemoConfig) -> dict[str, Any]:
+    """Write every rendered successful episode to ``<out>/<suite>/<version>`` (deterministic order)."""
+    from lada.data.rlds import RldsWriter
+    from lada.sim.libero import sim_versions
+
+    writer = RldsWriter(out, suite, version=cfg.version, episodes_per_shard=cfg.episodes_per_shard,
+                        image_encoding=cfg.image_encoding, jpeg_quality=cfg.jpeg_quality,
+                        description=f"{suite} scripted-expert demonstrations (record-then-render)")
+    per_task: dict[str, dict[str, int]] = {}
+    steps = 0
+    for t in tasks:
+        n_ok = n_fail = 0
+        for i in range(cfg.per_task):
+            sp = state_path(out, t, i)
+            if sp.with_suffix(".failed.json").exists():
+                n_fail += 1
+            if not sp.exists():
+                continue
+            with np.load(sp, allow_pickle=False) as z, \
+                    np.load(frames_path(out, t, i, cfg.image_size), allow_pickle=False) as f:
+                actions = z["actions"][:: cfg.frame_stride]
+                robot = z["robot_state"][:: cfg.frame_stride]
+                T = len(actions)
+                obs: dict[str, Any] = {"image": _split(f["image_bytes"], f["image_offsets"])}
+                if cfg.wrist:
+                    obs["wrist_image"] = _split(f["wrist_image_bytes"], f["wrist_image_offsets"])
+                if robot.size:
+                    obs["state"] = robot
+                if len(obs["image"]) != T:
+                    raise ValueError(f"{frames_path(out, t, i, cfg.image_size)}: {len(obs['image'])} frames "
+                                     f"for {T} steps (rendered with another frame_stride?)")
+            writer.write_episode({
+                "steps": {"observation": obs, "action": actions, "language_instruction": t.instruction,
+                          "reward": (np.arange(T) == T - 1).astype(np.float32)},
+                "episode_metadata": {"file_path": f"{suite}/{t.name}/{i:03d}"}})
+            n_ok += 1
+            steps += T
+        per_task[t.name] = {"success": n_ok, "failed": n_fail}
+    info = writer.close()
+    return {"suite": suite, "episodes": sum(v["success"] for v in per_task.values()),
+            "failed": sum(v["failed"] for v in per_task.values()), "steps": steps, "per_task": per_task,
+            "config": asdict(cfg), "sim_versions": sim_versions(), "dataset_dir": str(writer.version_dir),
+            "dataset_info": info}
+
+
+def _report_job(job: tuple[TaskSpec, list[int], int | None]) -> tuple[int, list[bool]]:
+    from lada.sim.base import make_expert
+
+    task, inits, max_steps = job
+    env = _env_for(task, {})
+    expert = make_expert(task)
+    res = []
+    for i in inits:
+        env.reset(i)
+        try:
+            res.append(run_expert(env, expert, task, max_steps or task.protocol.max_steps) is not None)
+        except Exception:
+            res.append(False)
+    return task.task_id, res
+
+
+def report(suite: str, task_ids: list[int] | None = None, inits: list[int] | None = None, workers: int = 2,
+           progress: Callable[[str, Any], None] | None = None) -> dict[int, list[bool]]:
+    """Run the expert on the official init states without writing data -> task_id -> successes."""
+    from lada.sim.base import get_suite
+
+    tasks = [t for t in get_suite(suite) if task_ids is None or t.task_id in task_ids]
+    # One job per (task, chunk of inits): env reuse within a job, parallelism across jobs.
+    jobs = []
+    for t in tasks:
+        idx = list(range(t.num_inits)) if inits is None else list(inits)
+        step = max(1, -(-len(idx) // max(1, workers if len(tasks) < workers else 1)))
+        jobs += [(t, idx[k:k + step], None) for k in range(0, len(idx), step)]
+    out: dict[int, list[bool]] = {t.task_id: [] for t in tasks}
+    for tid, res in _map(_report_job, jobs, workers, progress, "report"):
+        out[tid] += res
+    return out

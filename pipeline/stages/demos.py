@@ -1,0 +1,83 @@
+"""`lada demos`: scripted-expert demonstrations as RLDS (or, with --report, the expert's success table)."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+
+def _ids(spec: Optional[str]) -> list[int] | None:
+    """'0,3' or '0-9' or '0-4,7' -> [ints]; None stays None."""
+    if spec is None:
+        return None
+    out: list[int] = []
+    for part in spec.split(","):
+        part = part.strip()
+        if "-" in part:
+            a, b = part.split("-", 1)
+            out += list(range(int(a), int(b) + 1))
+        elif part:
+            out.append(int(part))
+    if not out:
+        raise typer.BadParameter(f"no indices in {spec!r}")
+    return out
+
+
+def demos(
+    suite: str = typer.Option(..., help="suite name, e.g. libero_object"),
+    out: Optional[Path] = typer.Option(None, help="output folder (states/, frames/, <suite>/<version>/)"),
+    per_task: int = typer.Option(50, help="demonstration attempts per task"),
+    workers: int = typer.Option(2, help="worker processes (0 = in this process)"),
+    tasks: Optional[str] = typer.Option(None, help="task ids, e.g. 0,3 or 0-4"),
+    image_size: int = typer.Option(128, help="rendered frame size (square)"),
+    frame_stride: int = typer.Option(1, help="render and keep every k-th step"),
+    wrist: bool = typer.Option(False, help="also render the wrist camera"),
+    image_encoding: str = typer.Option("jpeg", help="jpeg or png"),
+    report: bool = typer.Option(False, "--report", help="run the expert on init states, write nothing"),
+    inits: Optional[str] = typer.Option(None, help="with --report: init indices, e.g. 0-9 (default all)"),
+) -> None:
+    """Generate (resumably) or report scripted-expert demonstrations for a suite."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from lada.sim import demos as D
+
+    console = Console()
+    task_ids = _ids(tasks)
+    bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                   console=console, transient=True)
+    if report:
+        from lada.sim.base import get_suite
+
+        specs = [t for t in get_suite(suite) if task_ids is None or t.task_id in task_ids]
+        init_ids = _ids(inits)
+        n = sum(len(init_ids) if init_ids else t.num_inits for t in specs)
+        with bar:
+            job = bar.add_task(f"{suite} expert", total=n)
+            res = D.report(suite, task_ids, init_ids, workers,
+                           progress=lambda stage, r: bar.advance(job, len(r[1])))
+        rates = []
+        for t in specs:
+            r = res[t.task_id]
+            rate = sum(r) / len(r) if r else 0.0
+            rates.append(rate)
+            print(f"{t.task_id:3d}  {rate:5.2f}  ({sum(r)}/{len(r)})  {t.name}")
+        print(f"mean success {sum(rates) / len(rates):.2f}")
+        return
+    if out is None:
+        raise typer.BadParameter("--out is required unless --report")
+    cfg = D.DemoConfig(per_task=per_task, workers=workers, image_size=image_size, frame_stride=frame_stride,
+                       wrist=wrist, image_encoding=image_encoding)
+    with bar:
+        jobs = {"record": bar.add_task(f"{suite} record", total=None),
+                "render": bar.add_task(f"{suite} render", total=None)}
+        stats = D.generate(suite, out, cfg, task_ids, progress=lambda stage, r: bar.advance(jobs[stage]))
+    console.print(json.dumps({k: stats[k] for k in ("suite", "episodes", "failed", "steps", "dataset_dir")}))
+
+
+COMMANDS = {"demos": demos}

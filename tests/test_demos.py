@@ -1,0 +1,83 @@
+"""Record-then-render demonstrations: saved states -> frames -> RLDS, resumable."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from lada.sim import demos as D  # noqa: E402
+from lada.sim.base import get_suite, make_env  # noqa: E402
+
+
+def test_encoded_frames_round_trip_byte_exact_with_png():
+    from lada.data.rlds import decode_image
+
+    frames = np.random.default_rng(0).integers(0, 255, size=(3, 16, 16, 3), dtype=np.uint8)
+    data, offsets = D._encode(frames, "png", 95)
+    assert offsets.shape == (4,) and data.dtype == np.uint8
+    decoded = np.stack([decode_image(b) for b in D._split(data, offsets)])
+    assert np.array_equal(decoded, frames)
+
+
+def test_config_validates():
+    with pytest.raises(ValueError, match="frame_stride"):
+        D.DemoConfig(frame_stride=0)
+    with pytest.raises(ValueError, match="image_encoding"):
+        D.DemoConfig(image_encoding="webp")
+
+
+def test_cli_index_lists():
+    from pipeline.stages.demos import _ids
+
+    assert _ids("0-3,7") == [0, 1, 2, 3, 7] and _ids(None) is None
+
+
+def test_saved_states_render_into_rlds_exactly(tmp_path):
+    """A recorded trajectory (states + actions) becomes RLDS whose frames equal the env's own renders."""
+    from lada.data.rlds import read_episodes
+
+    task = get_suite("libero_object")[0]
+    env = make_env(task)
+    env.reset_random(D.DemoConfig().seed)
+    rng = np.random.default_rng(1)
+    states, robot, actions = [], [], []
+    for _ in range(6):
+        states.append(env.get_state())
+        robot.append(env.robot_state())
+        actions.append(rng.uniform(-1, 1, 7).astype(np.float32))
+        env.step(actions[-1])
+    D._save_npz(D.state_path(tmp_path, task, 0), states=np.stack(states), robot_state=np.stack(robot),
+                actions=np.stack(actions), scene=env.get_scene(), seed=np.int64(0), instruction=np.array(task.instruction))
+    D._save_json(D.state_path(tmp_path, task, 1).with_suffix(".failed.json"), {"reason": "test"})
+    cfg = D.DemoConfig(per_task=2, workers=0, image_encoding="png", frame_stride=2)
+    calls = []
+    stats = D.generate("libero_object", tmp_path, cfg, [0], progress=lambda s, r: calls.append(s))
+    assert calls == ["render"]                         # nothing to record: both episodes already accounted
+    assert stats["episodes"] == 1 and stats["failed"] == 1 and stats["steps"] == 3
+    (ep,) = list(read_episodes(tmp_path / "libero_object" / "1.0.0"))
+    expected = np.stack([env.render_state(s)["agentview"] for s in states[::2]])
+    assert np.array_equal(ep["steps/observation/image"], expected)
+    assert np.array_equal(ep["steps/action"], np.stack(actions)[::2])
+    assert np.allclose(ep["steps/observation/state"], np.stack(robot)[::2])
+    assert ep["steps/language_instruction"][0] == task.instruction.encode() or \
+        ep["steps/language_instruction"][0] == task.instruction
+    calls.clear()
+    D.generate("libero_object", tmp_path, cfg, [0], progress=lambda s, r: calls.append(s))
+    assert calls == []                                 # resumed: nothing redone
+    env.close()
+
+
+@pytest.mark.slow
+def test_generate_records_expert_demo_end_to_end(tmp_path):
+    from lada.data.rlds import read_episodes
+
+    cfg = D.DemoConfig(per_task=1, workers=0, frame_stride=4)
+    stats = D.generate("libero_object", tmp_path, cfg, [1])
+    assert stats["episodes"] == 1 and stats["failed"] == 0
+    (ep,) = list(read_episodes(tmp_path / "libero_object" / "1.0.0"))
+    T = ep["steps/action"].shape[0]
+    assert ep["steps/observation/image"].shape == (T, 128, 128, 3) and ep["steps/is_last"][-1]

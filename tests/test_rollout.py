@@ -1,0 +1,157 @@
+"""The parallel, resumable evaluator (lada.sim.rollout) on the real LIBERO simulator."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from lada.sim.base import get_suite  # noqa: E402
+from lada.sim.rollout import ConstantPolicy, evaluate, read_records, wilson_interval  # noqa: E402
+
+SHORT = {"max_steps": 8, "num_wait_steps": 2}
+
+
+def test_wilson_interval_known_values():
+    lo, hi = wilson_interval(5, 10)
+    assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)
+    assert wilson_interval(10, 10)[1] == 1.0 and wilson_interval(0, 0) == (0.0, 1.0)
+    with pytest.raises(ValueError):
+        wilson_interval(3, 2)
+
+
+class RaisingPolicy:
+    def predict(self, image, instruction):
+        raise RuntimeError("boom")
+
+    def __call__(self):
+        return self
+
+
+def test_resume_skips_recorded_episodes_and_keeps_one_record_each(tmp_path):
+    task = get_suite("libero_object")[0]
+    out = tmp_path / "eval.parquet"
+    seen = []
+    evaluate(ConstantPolicy(), [task], SHORT, workers=0, out_parquet=out, inits=[0, 1], progress=seen.append)
+    assert len(seen) == 2
+    seen.clear()
+    summary = evaluate(ConstantPolicy(), [task], SHORT, workers=0, out_parquet=out, inits=[0, 1, 2],
+                       progress=seen.append)
+    assert [r["init_index"] for r in seen] == [2]                 # only the missing episode ran
+    rows = pq.read_table(out).to_pylist()
+    assert sorted(r["init_index"] for r in rows) == [0, 1, 2]
+    assert all(r["steps"] == 8 and not r["success"] and r["failure_reason"] == "timeout" for r in rows)
+    assert summary["overall"]["episodes"] == 3 and summary["per_task"]["libero_object/0"]["success_rate"] == 0.0
+    assert summary["sim_versions"]["robosuite"] == "1.4.0"
+    assert not list(Path(str(out) + ".parts").glob("*.parquet"))   # parts merged away
+
+
+def test_raising_policy_is_recorded_not_fatal(tmp_path):
+    task = get_suite("libero_object")[0]
+    out = tmp_path / "eval.parquet"
+    summary = evaluate(RaisingPolicy(), [task], SHORT, workers=0, out_parquet=out, inits=[0, 1])
+    rows = read_records(out)
+    assert len(rows) == 2 and all(r["failure_reason"] == "policy error: RuntimeError: boom" for r in rows)
+    assert summary["failure_reasons"] == {"policy error": 2}
+
+
+def test_videos_for_first_k_episodes(tmp_path):
+    task = get_suite("libero_object")[0]
+    evaluate(ConstantPolicy(k=4), [task], SHORT, workers=0, out_parquet=tmp_path / "e.parquet", inits=[0, 1],
+             video_dir=tmp_path / "videos", videos_per_task=1)
+    names = sorted(p.name for p in (tmp_path / "videos").iterdir())
+    assert names == ["libero_object__00__init00__fail.mp4", "libero_object__00__init00__fail.png"]
+
+
+@pytest.mark.slow
+def test_worker_policy_error_is_reported_not_fatal(tmp_path):
+    task = get_suite("libero_object")[0]
+    out = tmp_path / "eval.parquet"
+    evaluate(RaisingPolicy(), [task], SHORT, workers=1, out_parquet=out, inits=[0, 1])
+    assert [r["failure_reason"] for r in read_records(out)] == ["policy error: RuntimeError: boom"] * 2
+
+
+@pytest.mark.slow
+def test_resume_after_kill_mid_run(tmp_path):
+    out = tmp_path / "eval.parquet"
+    script = textwrap.dedent(f"""
+        import os; os.environ.setdefault("MUJOCO_GL", "egl")
+        from lada.sim.base import get_suite
+        from lada.sim.rollout import ConstantPolicy, evaluate
+        evaluate(ConstantPolicy(), [get_suite("libero_object")[0]], {{"max_steps": 40, "num_wait_steps": 2}},
+                 workers=2, out_parquet={str(out)!r}, inits=list(range(8)))
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], start_new_session=True)
+    parts = Path(str(out) + ".parts")
+    deadline = time.time() + 300
+    while time.time() < deadline and len(list(parts.glob("*.parquet"))) < 2:
+        time.sleep(0.5)
+    os.killpg(proc.pid, 9)                 # kill the evaluator and its workers mid-run
+    proc.wait()
+    n_before = len(read_records(out))
+    assert 2 <= n_before < 8 and not out.exists()
+    seen = []
+    evaluate(ConstantPolicy(), [get_suite("libero_object")[0]], {"max_steps": 40, "num_wait_steps": 2},
+             workers=2, out_parquet=out, inits=list(range(8)), progress=seen.append)
+    rows = pq.read_table(out).to_pylist()
+    assert sorted(r["init_index"] for r in rows) == list(range(8))
+    assert len(seen) == 8 - n_before
+
+
+class ReplayPolicy:
+    """Deterministic: replays recorded expert actions for scenes whose first frame it recognises."""
+
+    def __init__(self, table):
+        self.table, self.current, self.t = table, None, 0
+
+    def predict(self, image, instruction):
+        key = hashlib.sha1(image.tobytes()).hexdigest()
+        if key in self.table:
+            self.current, self.t = self.table[key], 0
+        if self.current is None or self.t >= len(self.current):
+            return np.zeros((8, 7))
+        chunk = self.current[self.t:self.t + 8]
+        self.t += len(chunk)
+        return chunk
+
+    def __call__(self):
+        return ReplayPolicy(self.table)
+
+
+@pytest.mark.slow
+def test_success_rates_match_for_one_and_two_workers(tmp_path):
+    from lada.sim.base import make_env, make_expert
+
+    task = get_suite("libero_object")[0]
+    env, expert = make_env(task), make_expert(task)
+    env.reset(0)
+    for _ in range(10):
+        env.step(np.array(task.protocol.wait_action, float))
+    first = env.render()["agentview"]
+    expert.reset(env)
+    actions = []
+    for _ in range(task.protocol.max_steps):
+        actions.append(expert.act(env))
+        if env.step(actions[-1]):
+            break
+    env.close()
+    policy = ReplayPolicy({hashlib.sha1(first.tobytes()).hexdigest(): np.array(actions)})
+    runs = {}
+    for w in (1, 2):
+        s = evaluate(policy, [task], None, workers=w, out_parquet=tmp_path / f"w{w}.parquet", inits=[0, 1, 2])
+        runs[w] = sorted((r["init_index"], r["success"], r["steps"]) for r in read_records(tmp_path / f"w{w}.parquet"))
+        assert s["overall"]["episodes"] == 3
+    assert runs[1] == runs[2]
+    assert runs[1][0][1] is True                 # the replayed expert solves init 0 in the evaluator too
