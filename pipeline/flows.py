@@ -1,0 +1,326 @@
+"""Prefect flows: ``ablations`` (variants × benchmarks fanned out over a process pool) and ``repro``.
+
+Both run the *same* stage commands as DVC: the ``cmd`` of each stage is read from ``dvc.yaml``
+(``foreach``/``matrix`` expanded and ``${...}`` interpolated by :mod:`pipeline.dvcfile`), run as a
+subprocess in the stage's ``wdir``, in dependency order. Afterwards one ``dvc commit -f`` records the
+stages that ran, so a later ``dvc repro`` does not redo them. DVC is never run concurrently: parallel
+``dvc repro`` processes in one workspace collide on DVC's lock, so the fan-out happens in Prefect
+(``ProcessPoolTaskRunner`` here; on a cluster swap in ``prefect_dask.DaskTaskRunner`` or
+``prefect_ray.RayTaskRunner`` — ``pip install prefect-dask`` / ``prefect-ray`` — with the same
+flow body, since tasks only run shell commands on a shared workspace).
+
+One flow run = one MLflow parent run; the stage processes inherit its id (``LADA_PARENT_RUN_ID``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+from prefect import flow, get_run_logger, task
+from prefect.futures import wait
+from prefect.task_runners import ProcessPoolTaskRunner
+
+from pipeline.dvcfile import Stage, load_stages, repro_under_parent, run_dvc, stale_stages, tail, tool_env, upstream
+from pipeline.params import load_params
+
+DEFAULT_VARIANTS = ["lada", "no_scl", "no_aw", "clip_rt"]
+DEFAULT_BENCHMARKS = ["libero", "mimicgen"]
+EVAL_RETRIES = 2                 # a crashed eval shard is retried; the evaluator resumes from its saved shards
+
+
+def stage_names(variants: list[str], benchmarks: list[str]) -> list[str]:
+    """The stages an ablation sweep runs, named as ``dvc.yaml``'s foreach/matrix expand them."""
+    names = [f"pretrain@{v}" for v in variants]
+    names += [f"finetune@{v}-{b}" for v in variants for b in benchmarks]
+    names += [f"eval_{b}@{v}" for v in variants for b in benchmarks]
+    return names
+
+
+def _run_cmd(name: str, cmds: list[str], cwd: str, env: dict[str, str], clear: list[str]) -> str:
+    """Run one stage's commands like ``dvc repro`` would: clear its non-persistent outs (first
+    attempt only, so a retried eval resumes from the shards it saved), then each cmd in a shell."""
+    from prefect.runtime import task_run
+    if task_run.run_count <= 1:
+        for out in clear:
+            p = Path(cwd, out)
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            elif p.exists() or p.is_symlink():
+                p.unlink()
+    full_env = {**tool_env(), **env}
+    logs = []
+    for cmd in cmds:
+        proc = subprocess.run(cmd, shell=True, cwd=cwd, env=full_env, capture_output=True, text=True)
+        logs.append(proc.stdout + proc.stderr)
+        if proc.returncode != 0:
+            raise RuntimeError(f"stage {name}: `{cmd}` exited {proc.returncode} (attempt {task_run.run_count}):\n"
+                               f"{tail(proc.stdout)}\n{tail(proc.stderr)}")
+    return tail("".join(logs), 2000)
+
+
+@task(name="stage", task_run_name="{name}")
+def run_stage(name: str, cmds: list[str], cwd: str, env: dict[str, str], clear: list[str]) -> str:
+    return _run_cmd(name, cmds, cwd, env, clear)
+
+
+@task(name="eval-stage", task_run_name="{name}", retries=EVAL_RETRIES, retry_delay_seconds=2)
+def run_eval_stage(name: str, cmds: list[str], cwd: str, env: dict[str, str], clear: list[str]) -> str:
+    return _run_cmd(name, cmds, cwd, env, clear)
+
+
+def _submit_plan(stages: dict[str, Stage], plan: list[str], root: Path, env: dict[str, str]) -> dict[str, Any]:
+    """Submit every stage of ``plan`` (topologically ordered) with ``wait_for`` its upstream futures."""
+    futures: dict[str, Any] = {}
+    planned = set(plan)
+    for name in plan:
+        st = stages[name]
+        deps = [futures[u] for u in upstream(stages, name) if u in planned]
+        runner = run_eval_stage if name.startswith("eval") else run_stage
+        futures[name] = runner.submit(name, st.cmds, str(root / st.wdir), env,
+                                      [o.path for o in st.outs if not o.persist], wait_for=deps)
+    return futures
+
+
+def _topological(stages: dict[str, Stage], names: list[str]) -> list[str]:
+    chosen, order, seen = set(names), [], set()
+
+    def visit(n: str) -> None:
+        if n in seen:
+            return
+        seen.add(n)
+        for u in sorted(upstream(stages, n)):
+            if u in chosen:
+                visit(u)
+        order.append(n)
+
+    for n in names:
+        visit(n)
+    return order
+
+
+def _closure_downstream(stages: dict[str, Stage], names: list[str], roots: set[str]) -> set[str]:
+    """``roots`` plus every stage in ``names`` downstream of one of them."""
+    out = set(roots)
+    for n in _topological(stages, names):
+        if upstream(stages, n) & out:
+            out.add(n)
+    return out
+
+
+def _snapshot_metrics(root: Path, stages: dict[str, Stage], names: list[str], seed: int) -> None:
+    """Keep an extra seed's metrics files (``reports/seeds/<seed>/<path>``) before the next seed overwrites them."""
+    for n in names:
+        for m in stages[n].metrics:
+            src = root / stages[n].wdir / m
+            if src.exists():
+                dst = root / "reports" / "seeds" / str(seed) / m
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(src, dst)
+
+
+@flow(name="ablations", task_runner=ProcessPoolTaskRunner(), log_prints=True)
+def ablations(variants: list[str] | None = None, benchmarks: list[str] | None = None,
+              seeds: list[int] | None = None, params_file: str | None = None,
+              project_dir: str = ".", force: bool = False, track: bool = True) -> dict[str, list[str]]:
+    """Run ``pretrain@v → finetune@v-b → eval_b@v`` for every variant × benchmark, in parallel where
+    the DAG allows, then ``dvc commit`` them.
+
+    variants / benchmarks: default ``params.yaml``'s ``variants`` / ``benchmarks`` (else all four
+    variants and both benchmarks). seeds: extra seeds run first with ``LADA_SEED=<seed>`` (recorded
+    in MLflow and copied to ``reports/seeds/<seed>/``, not committed); the params seed runs last and
+    is the one DVC records. params_file: an overlay (e.g. ``params/paper.yaml``) passed to the stages
+    as ``LADA_PARAMS_OVERLAY``; its results are not ``dvc commit``-ed (dvc.lock records params.yaml). force: run stages even if ``dvc status`` says they are up to date.
+    Returns ``{"ran": [...], "skipped": [...], "committed": [...]}``.
+    """
+    logger = get_run_logger()
+    root = Path(project_dir).resolve()
+    params = load_params(root / "params.yaml", overlay=params_file)
+    variants = list(variants or params.get("variants") or DEFAULT_VARIANTS)
+    benchmarks = list(benchmarks or params.get("benchmarks") or DEFAULT_BENCHMARKS)
+    stages = load_stages(root / "dvc.yaml", params)
+    names = stage_names(variants, benchmarks)
+    missing = [n for n in names if n not in stages]
+    if missing:
+        raise KeyError(f"{root / 'dvc.yaml'} has no stage(s) {missing}; it defines {sorted(stages)}")
+    plan = _topological(stages, names)
+    outside = sorted(set().union(*(upstream(stages, n) for n in plan)) - set(plan))
+    env: dict[str, str] = {"LADA_ROOT": str(root)}
+    if params_file:
+        env["LADA_PARAMS_OVERLAY"] = params_file
+
+    parent = None
+    if track:
+        from pipeline import tracking
+        from prefect.runtime import flow_run
+        parent = tracking.start_parent(f"ablations@{flow_run.name or 'local'}",
+                                       {"flow": "ablations", "variants": ",".join(variants),
+                                        "benchmarks": ",".join(benchmarks)})
+        env[tracking.PARENT_ENV] = parent
+    status = "FAILED"
+    try:
+        if outside:    # the shared inputs (demos, ingest, label): one sequential dvc process
+            logger.info("dvc repro %s", " ".join(outside))
+            run_dvc(root, "repro", *outside)
+        extra_seeds = [s for s in (seeds or []) if s != params.get("seed")]
+        for seed in extra_seeds:
+            logger.info("seed %s: running %d stages", seed, len(plan))
+            futs = _submit_plan(stages, plan, root, {**env, "LADA_SEED": str(seed)})
+            for f in futs.values():
+                f.result()
+            _snapshot_metrics(root, stages, plan, seed)
+        todo = set(plan) if force or extra_seeds else _closure_downstream(stages, plan, stale_stages(root, plan))
+        run_plan = [n for n in plan if n in todo]
+        logger.info("running %s; up to date: %s", run_plan, [n for n in plan if n not in todo])
+        futs = _submit_plan(stages, run_plan, root, env)
+        wait(list(futs.values()))
+        done = [n for n in run_plan if futs[n].state.is_completed()]
+        # Record what succeeded even if something else failed; one process (DVC's lock). Not under
+        # an overlay: dvc.lock would pair these outputs with params.yaml's values, which they do not match.
+        committed = done if done and not params_file else []
+        if committed:
+            run_dvc(root, "commit", "-f", *committed)
+        failed = [n for n in run_plan if n not in done]
+        if failed:
+            raise RuntimeError(f"stages failed: {failed} (committed: {committed})")
+        status = "FINISHED"
+        return {"ran": run_plan, "skipped": [n for n in plan if n not in todo], "committed": committed}
+    finally:
+        if parent:
+            from pipeline import tracking
+            tracking.end_parent(parent, status)
+
+
+@flow(name="repro", log_prints=True)
+def repro(targets: list[str] | None = None, project_dir: str = ".", force: bool = False) -> str:
+    """``dvc repro [targets]`` under one MLflow parent run (every stage run links to it)."""
+    out = repro_under_parent(Path(project_dir).resolve(), targets, force)
+    print(tail(out))
+    return out
+
+
+def _healthy(api_url: str, timeout: float = 2.0) -> bool:
+    import urllib.request
+    try:
+        with urllib.request.urlopen(api_url.rstrip("/") + "/health", timeout=timeout) as r:
+            return r.status == 200
+    except OSError:
+        return False
+
+
+def _spawn(args: list[str], env: dict[str, str], log: Path, cwd: Path) -> subprocess.Popen[bytes]:
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "ab") as f:   # the child keeps its own copy of the descriptor
+        return subprocess.Popen(args, cwd=cwd, env=env, stdout=f, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, start_new_session=True)
+
+
+def launch(root: Path, port: int = 4200, wait_s: float = 90.0) -> dict[str, Any]:
+    """Start a local Prefect server on 127.0.0.1 (unless ``$PREFECT_API_URL`` answers) and a
+    process serving the deployments; write their PIDs to ``.prefect/lada-serve.json``; return that record.
+
+    ``PREFECT_HOME`` defaults to ``<root>/.prefect`` so the server's database stays in the project.
+    """
+    import time
+    env = {**os.environ, "PREFECT_HOME": os.environ.get("PREFECT_HOME", str(root / ".prefect")),
+           "PREFECT_SERVER_ANALYTICS_ENABLED": "false", "DO_NOT_TRACK": "1"}
+    home = Path(env["PREFECT_HOME"])
+    api = os.environ.get("PREFECT_API_URL") or f"http://127.0.0.1:{port}/api"
+    record: dict[str, Any] = {"api_url": api, "server_pid": None, "serve_pid": None,
+                              "logs": [str(home / "server.log"), str(home / "serve.log")]}
+    if not _healthy(api):
+        exe = shutil.which("prefect") or str(Path(sys.executable).parent / "prefect")
+        api = f"http://127.0.0.1:{port}/api"
+        server = _spawn([exe, "server", "start", "--host", "127.0.0.1", "--port", str(port), "--analytics-off"],
+                        env, home / "server.log", root)
+        record.update(api_url=api, server_pid=server.pid)
+        deadline = time.monotonic() + wait_s
+        while not _healthy(api):
+            if server.poll() is not None or time.monotonic() > deadline:
+                stop_pids([server.pid])
+                raise RuntimeError(f"Prefect server did not come up on {api}; see {home / 'server.log'}")
+            time.sleep(0.5)
+    env["PREFECT_API_URL"] = api
+    record["serve_pid"] = _spawn([sys.executable, "-m", "pipeline.flows", "serve"], env,
+                                 home / "serve.log", root).pid
+    (home / "lada-serve.json").write_text(json.dumps(record, indent=2) + "\n")
+    return record
+
+
+def stop_pids(pids: list[int], timeout: float = 15.0) -> list[int]:
+    """SIGTERM each pid's process group (we started them as session leaders), SIGKILL what is left
+    after ``timeout`` s (Prefect workers may ignore SIGTERM), then wait for it. Returns the pids
+    that were running."""
+    import signal
+    import time
+    alive = []
+    for pid in pids:
+        try:
+            os.killpg(pid, signal.SIGTERM)
+            alive.append(pid)
+        except (ProcessLookupError, PermissionError):
+            continue
+    for sig_timeout, sig in ((timeout, None), (10.0, signal.SIGKILL)):
+        deadline = time.monotonic() + sig_timeout
+        for pid in alive:
+            if sig is not None and _exists(pid):
+                try:
+                    os.killpg(pid, sig)
+                except ProcessLookupError:
+                    pass
+            while _exists(pid) and time.monotonic() < deadline:
+                time.sleep(0.2)
+    return alive
+
+
+def _exists(pid: int) -> bool:
+    """Whether ``pid`` still runs; reaps it first if it is our own exited child."""
+    try:
+        if os.waitpid(pid, os.WNOHANG)[0] == pid:
+            return False
+    except ChildProcessError:
+        pass
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:   # a zombie still answers kill(0); its state in /proc says it is gone
+        return Path(f"/proc/{pid}/stat").read_text().split(") ")[1][0] != "Z"
+    except OSError:
+        return True
+
+
+def stop(root: Path) -> list[int]:
+    """Stop what :func:`launch` started (serve process first), by the PIDs it recorded."""
+    rec_path = Path(os.environ.get("PREFECT_HOME", str(root / ".prefect"))) / "lada-serve.json"
+    if not rec_path.exists():
+        return []
+    rec = json.loads(rec_path.read_text())
+    stopped = stop_pids([p for p in (rec.get("serve_pid"), rec.get("server_pid")) if p])
+    rec_path.unlink()
+    return stopped
+
+
+def serve() -> None:
+    """Serve ``ablations/ablations`` and ``repro/repro`` from this process (blocks). Needs PREFECT_API_URL."""
+    from prefect import serve as prefect_serve
+    from prefect.deployments.runner import EntrypointType
+    prefect_serve(
+        ablations.to_deployment(name="ablations", entrypoint_type=EntrypointType.MODULE_PATH),
+        repro.to_deployment(name="repro", entrypoint_type=EntrypointType.MODULE_PATH),
+    )
+
+
+if __name__ == "__main__":
+    if sys.argv[1:] == ["serve"]:
+        # Serve the flows of the *imported* module: run as __main__, their entrypoint would read
+        # "__main__.ablations", which the flow-run subprocess cannot load.
+        import pipeline.flows
+        pipeline.flows.serve()
+    else:
+        raise SystemExit("usage: python -m pipeline.flows serve")

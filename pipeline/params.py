@@ -1,0 +1,151 @@
+"""Parameters and provenance for a stage run: params.yaml (+ overlay), a stable hash, git state, DVC experiment.
+
+Stages read their knobs through :func:`load_params` so that the values DVC tracks (``params.yaml``
+keys listed per stage in ``dvc.yaml``) are exactly the values the code sees. An overlay
+(``params/paper.yaml``) is deep-merged on top; it comes from the ``overlay`` argument or the
+``LADA_PARAMS_OVERLAY`` environment variable. ``LADA_SEED`` overrides the top-level ``seed`` key:
+the ablation flow uses it to run extra seeds without editing ``params.yaml``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+import yaml
+
+PARAMS_FILE = "params.yaml"
+OVERLAY_ENV = "LADA_PARAMS_OVERLAY"
+SEED_ENV = "LADA_SEED"
+
+
+def repo_root(start: str | os.PathLike[str] | None = None) -> Path:
+    """The project root: ``LADA_ROOT`` if set, else the nearest folder above ``start`` (default the
+    working directory) holding ``dvc.yaml``, ``params.yaml`` or ``.git``; else ``start`` itself."""
+    env = os.environ.get("LADA_ROOT")
+    if env:
+        return Path(env).resolve()
+    here = Path(start or os.getcwd()).resolve()
+    for d in (here, *here.parents):
+        if any((d / m).exists() for m in ("dvc.yaml", PARAMS_FILE, ".git")):
+            return d
+    return here
+
+
+def deep_merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """``over`` on top of ``base``; nested mappings merge, everything else (lists included) replaces."""
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+            out[k] = deep_merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except FileNotFoundError:
+        raise FileNotFoundError(f"params file not found: {path}") from None
+    except yaml.YAMLError as e:
+        raise ValueError(f"params file {path} is not valid YAML: {e}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"params file {path} must hold a mapping at the top level, got {type(data).__name__}")
+    return data
+
+
+def load_params(path: str | os.PathLike[str] | None = None,
+                overlay: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+    """``params.yaml`` (default: at :func:`repo_root`) deep-merged with ``overlay`` or ``$LADA_PARAMS_OVERLAY``,
+    then ``$LADA_SEED`` applied to ``seed``."""
+    root = repo_root()
+    p = Path(path) if path is not None else root / PARAMS_FILE
+    params = _read_yaml(p)
+    ov = overlay if overlay is not None else os.environ.get(OVERLAY_ENV) or None
+    if ov:
+        ovp = Path(ov)
+        params = deep_merge(params, _read_yaml(ovp if ovp.is_absolute() else root / ovp))
+    seed = os.environ.get(SEED_ENV)
+    if seed:
+        try:
+            params["seed"] = int(seed)
+        except ValueError:
+            raise ValueError(f"{SEED_ENV}={seed!r} is not an integer") from None
+    return params
+
+
+def get_key(params: Mapping[str, Any], key: str) -> Any:
+    """``params['a']['b']`` for ``key='a.b'``; a clear KeyError naming the missing part."""
+    cur: Any = params
+    for i, part in enumerate(key.split(".")):
+        if not isinstance(cur, Mapping) or part not in cur:
+            raise KeyError(f"params key {key!r} not found (missing {'.'.join(key.split('.')[:i + 1])!r})")
+        cur = cur[part]
+    return cur
+
+
+def select(params: Mapping[str, Any], keys: Iterable[str] | None) -> dict[str, Any]:
+    """The sub-dict of the dotted ``keys`` a stage uses (``None`` = everything)."""
+    if keys is None:
+        return dict(params)
+    out: dict[str, Any] = {}
+    for key in keys:
+        parts = key.split(".")
+        cur = out
+        for part in parts[:-1]:
+            cur = cur.setdefault(part, {})
+        cur[parts[-1]] = get_key(params, key)
+    return out
+
+
+def params_hash(params: Mapping[str, Any], keys: Iterable[str] | None = None) -> str:
+    """A 12-hex-digit hash of the selected params, independent of key order and YAML formatting."""
+    blob = json.dumps(select(params, keys), sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+def flatten(d: Mapping[str, Any], prefix: str = "", sep: str = ".") -> dict[str, Any]:
+    """``{'a': {'b': 1}} -> {'a.b': 1}``; lists stay values."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}{sep}{k}" if prefix else str(k)
+        if isinstance(v, Mapping) and v:
+            out.update(flatten(v, key, sep))
+        else:
+            out[key] = v
+    return out
+
+
+@dataclass(frozen=True)
+class GitInfo:
+    commit: str          # full sha, or "unknown" outside a git checkout
+    dirty: bool          # tracked files differ from HEAD
+
+    @property
+    def short(self) -> str:
+        return self.commit[:7]
+
+
+def git_info(root: str | os.PathLike[str] | None = None) -> GitInfo:
+    """HEAD's commit and whether tracked files are modified (untracked files do not count: DVC outputs
+    and caches live untracked in the workspace)."""
+    cwd = Path(root) if root is not None else repo_root()
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True,
+                                timeout=10, check=True).stdout.strip()
+        status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=cwd,
+                                capture_output=True, text=True, timeout=10, check=True).stdout
+    except (subprocess.SubprocessError, FileNotFoundError):
+        return GitInfo("unknown", False)
+    return GitInfo(commit, bool(status.strip()))
+
+
+def dvc_experiment() -> str | None:
+    """The DVC experiment name: DVC sets ``DVC_EXP_NAME`` for the stages of ``dvc exp run``."""
+    return os.environ.get("DVC_EXP_NAME") or None

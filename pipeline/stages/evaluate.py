@@ -1,0 +1,94 @@
+"""`lada eval`: roll out a fine-tuned checkpoint on LIBERO or MimicGen suites; write the episode
+records, the summary, and the DVC metrics JSON that `lada tables` reads (also logged to MLflow).
+
+params.yaml section read: ``eval.<benchmark>`` with optional ``suites``, ``trials`` (init states
+per task), ``workers``, ``videos_per_task`` and ``protocol`` (overrides of the task protocol), and
+the top-level ``profile`` (the row label in the tables, e.g. "default (small-scale)").
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import functools
+import json
+import os
+from pathlib import Path
+from typing import Any, Optional
+
+import typer
+
+BENCHMARKS = ("libero", "mimicgen")
+DEFAULT_SUITES = {"libero": ["libero_spatial", "libero_object", "libero_goal", "libero_10"]}
+
+
+def _suites_for(benchmark: str, suites: list[str] | None, section: dict[str, Any]) -> list[str]:
+    from lada.sim.base import LIBERO_SUITES, MIMICGEN_VARIANTS
+    known = list(LIBERO_SUITES) if benchmark == "libero" else list(MIMICGEN_VARIANTS)
+    chosen = list(suites or section.get("suites") or DEFAULT_SUITES.get(benchmark, known))
+    bad = [s for s in chosen if s not in known]
+    if bad:
+        raise typer.BadParameter(f"suites {bad} are not {benchmark} suites; known: {known}")
+    return chosen
+
+
+def eval(  # noqa: A001 -- the stage is called `lada eval`
+    benchmark: str = typer.Option(..., help="libero | mimicgen"),
+    checkpoint: Path = typer.Option(..., help="fine-tuned checkpoint (models/finetune/<variant>-<benchmark>/model.pt)"),
+    variant: str = typer.Option(..., help="variant id (lada, no_scl, no_aw, clip_rt): names the run and the table row"),
+    suites: Optional[list[str]] = typer.Option(None, help="suites to evaluate (default: params eval.<benchmark>.suites)"),
+    out: Path = typer.Option(..., help="folder for episodes.parquet, summary.json and videos/"),
+    metrics: Optional[Path] = typer.Option(None, help="DVC metrics JSON (default reports/metrics/eval_<benchmark>@<variant>.json)"),
+    trials: Optional[int] = typer.Option(None, help="init states per task (default: params, else all 50)"),
+    workers: Optional[int] = typer.Option(None, help="rollout processes (default: params, else CPU count)"),
+) -> None:
+    """Evaluate one checkpoint: per-task and per-suite success with Wilson 95% intervals."""
+    if benchmark not in BENCHMARKS:
+        raise typer.BadParameter(f"--benchmark must be one of {BENCHMARKS}, got {benchmark!r}")
+    if not checkpoint.is_file():
+        raise typer.BadParameter(f"checkpoint not found: {checkpoint}")
+    from pipeline import tracking
+    from pipeline.params import git_info, load_params, repo_root
+
+    params = load_params() if (repo_root() / "params.yaml").exists() else {}
+    section = dict((params.get("eval") or {}).get(benchmark) or {})
+    chosen = _suites_for(benchmark, suites, section)
+    n_trials = trials if trials is not None else section.get("trials")
+    n_workers = workers if workers is not None else int(section.get("workers") or os.cpu_count() or 1)
+    metrics_path = metrics or Path("reports/metrics") / f"eval_{benchmark}@{variant}.json"
+    stage = f"eval_{benchmark}"
+    with tracking.stage_run(stage, variant, params, keys=[k for k in ("profile", "eval") if k in params]) as run:
+        # Imported after the store check: the stage fails before any simulator is built.
+        from lada.policy import load_policy
+        from lada.sim.base import get_suite
+        from lada.sim.rollout import evaluate
+
+        tasks = [t for s in chosen for t in get_suite(s)]
+        inits = list(range(int(n_trials))) if n_trials else None
+        out.mkdir(parents=True, exist_ok=True)
+        video_dir = out / "videos" if int(section.get("videos_per_task") or 0) > 0 else None
+        done = [0]
+
+        def progress(rec: dict[str, Any]) -> None:
+            done[0] += 1
+            run.log_fn({"episodes_done": done[0], "success": float(rec["success"])}, done[0])
+
+        summary = evaluate(functools.partial(load_policy, str(checkpoint)), tasks,
+                           protocol=section.get("protocol") or None, workers=n_workers,
+                           out_parquet=out / "episodes.parquet", inits=inits, video_dir=video_dir,
+                           videos_per_task=int(section.get("videos_per_task") or 0), progress=progress)
+        g = git_info()
+        result = {"benchmark": benchmark, "variant": variant, "checkpoint": str(checkpoint),
+                  "profile": str(params.get("profile") or "unknown profile"), "commit": g.commit,
+                  "dirty": g.dirty, "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+                  "suites": chosen, "trials_per_task": n_trials, **summary}
+        tmp = out / ".summary.json.tmp"
+        tmp.write_text(json.dumps(result, indent=2, sort_keys=True, default=str) + "\n")
+        os.replace(tmp, out / "summary.json")
+        run.log_metrics_json(metrics_path, result)
+        if video_dir is not None and video_dir.exists():
+            run.log_artifact(video_dir, "videos")
+    typer.echo(f"{stage}@{variant}: overall {result['overall']['success_rate']:.3f} "
+               f"over {result['overall']['episodes']} episodes -> {metrics_path}")
+
+
+COMMANDS = {"eval": eval}

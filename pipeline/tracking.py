@@ -1,0 +1,370 @@
+"""MLflow tracking for stage runs: the only module of the project that talks to MLflow.
+
+One MLflow run per stage execution, named ``<stage>@<item>`` and tagged with the stage, the git
+commit and dirty flag, the params hash, the DVC experiment and ``mlflow.parentRunId``. A parent
+run groups one ``dvc repro`` or one flow run; its id reaches the stage processes through the
+environment variable ``LADA_PARENT_RUN_ID`` (DVC and Prefect both pass the environment on).
+
+The store is ``sqlite:///mlflow.db`` at the project root unless ``MLFLOW_TRACKING_URI`` says
+otherwise (e.g. ``http://127.0.0.1:5000``); artifacts of the sqlite store go to ``mlartifacts/``.
+An unreachable store fails the stage at :func:`stage_run` entry, before any compute.
+
+Usage in a stage::
+
+    with stage_run("pretrain", "lada", params, keys=["pretrain", "model"], curve_path=...) as run:
+        lada.train.pretrain(cfg, log_fn=run.log_fn)
+        run.log_metrics_json("reports/metrics/pretrain_lada.json", summary)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.metadata
+import json
+import math
+import os
+import re
+import tempfile
+import urllib.error
+import urllib.request
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator, Mapping
+
+from pipeline.params import dvc_experiment, flatten, git_info, params_hash, repo_root, select
+
+os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+
+PARENT_ENV = "LADA_PARENT_RUN_ID"
+EXPERIMENT_ENV = "LADA_MLFLOW_EXPERIMENT"
+DEFAULT_EXPERIMENT = "lada"
+_BAD_KEY = re.compile(r"[^A-Za-z0-9_\-. /]")
+_PARAM_VALUE_MAX = 6000          # MLflow 3's limit on a param value's length
+_LIST_MAX = 4                    # longer numeric lists are data, not metrics
+_BATCH = 100                     # params per log_batch call (MLflow's limit); metrics allow 1000
+
+
+class TrackingStoreUnavailable(RuntimeError):
+    """The MLflow tracking store cannot be reached or written."""
+
+
+def tracking_uri(root: str | os.PathLike[str] | None = None) -> str:
+    """``$MLFLOW_TRACKING_URI`` or ``sqlite:///<root>/mlflow.db``."""
+    env = os.environ.get("MLFLOW_TRACKING_URI")
+    if env:
+        return env
+    return f"sqlite:///{(Path(root) if root else repo_root()) / 'mlflow.db'}"
+
+
+def check_store(uri: str | None = None, timeout: float = 3.0) -> str:
+    """Fail fast with a clear message if ``uri`` cannot be used; return it otherwise.
+
+    http(s): ``GET <uri>/health`` within ``timeout`` seconds (MLflow's own client retries for
+    minutes). sqlite: the database's folder exists (or can be made) and is writable.
+    """
+    uri = uri or tracking_uri()
+    hint = "start one with `mlflow server --backend-store-uri sqlite:///mlflow.db`, or unset MLFLOW_TRACKING_URI"
+    if uri.startswith(("http://", "https://")):
+        try:
+            with urllib.request.urlopen(uri.rstrip("/") + "/health", timeout=timeout) as r:
+                if r.status != 200:
+                    raise TrackingStoreUnavailable(f"MLflow tracking server {uri} answered /health with {r.status}; {hint}")
+        except (urllib.error.URLError, OSError, ValueError) as e:
+            raise TrackingStoreUnavailable(
+                f"MLflow tracking server {uri} is unreachable ({e}); nothing was computed. {hint}") from None
+    elif uri.startswith("sqlite:///"):
+        db = Path(uri[len("sqlite:///"):])
+        folder = db.parent
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            with tempfile.NamedTemporaryFile(dir=folder, prefix=".mlflow-probe-"):
+                pass
+            if db.exists() and not os.access(db, os.W_OK):
+                raise PermissionError(f"{db} is read-only")
+        except OSError as e:
+            raise TrackingStoreUnavailable(
+                f"MLflow tracking store {uri}: cannot write {folder} ({e}); nothing was computed.") from None
+    elif uri.startswith("file:") or "://" not in uri:
+        raise TrackingStoreUnavailable(
+            f"MLflow tracking URI {uri!r} is a file store, which MLflow 3 deprecates; use sqlite:///mlflow.db")
+    return uri
+
+
+def _client(uri: str):
+    from mlflow.tracking import MlflowClient
+    return MlflowClient(tracking_uri=uri)
+
+
+def _experiment_id(uri: str) -> str:
+    """Get or create the experiment; the sqlite store keeps its artifacts under ``<root>/mlartifacts``."""
+    client = _client(uri)
+    name = os.environ.get(EXPERIMENT_ENV, DEFAULT_EXPERIMENT)
+    try:
+        exp = client.get_experiment_by_name(name)
+        if exp is not None:
+            return exp.experiment_id
+        location = None
+        if uri.startswith("sqlite:///"):
+            location = (Path(uri[len("sqlite:///"):]).parent / "mlartifacts").resolve().as_uri()
+        return client.create_experiment(name, artifact_location=location)
+    except Exception as e:  # noqa: BLE001 -- any store failure means the same thing to a stage
+        if type(e).__name__ == "RestException" and "RESOURCE_ALREADY_EXISTS" in str(e):
+            return client.get_experiment_by_name(name).experiment_id   # a concurrent stage created it
+        raise TrackingStoreUnavailable(f"MLflow tracking store {uri} failed: {e}") from e
+
+
+def _key(k: str) -> str:
+    return _BAD_KEY.sub("_", k)
+
+
+def numeric_items(metrics: Mapping[str, Any]) -> dict[str, float]:
+    """Flattened numeric leaves of ``metrics`` (bools as 0/1); a short list of numbers (an interval
+    ``ci95: [lo, hi]``) becomes ``key.0``, ``key.1``, ...; strings, other lists and None are not metrics."""
+    out: dict[str, float] = {}
+    items: list[tuple[str, Any]] = []
+    for k, v in flatten(metrics).items():
+        if isinstance(v, (list, tuple)) and 0 < len(v) <= _LIST_MAX and all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+            items.extend((f"{k}.{i}", x) for i, x in enumerate(v))
+        else:
+            items.append((k, v))
+    for k, v in items:
+        if isinstance(v, bool):
+            out[_key(k)] = float(v)
+        elif isinstance(v, (int, float)) or (hasattr(v, "__float__") and not isinstance(v, (str, bytes))):
+            try:
+                out[_key(k)] = float(v)
+            except (TypeError, ValueError):
+                continue
+    return out
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+@dataclass
+class StageRun:
+    """The active stage run. ``log_fn`` is what the library's ``log_fn(metrics, step)`` receives."""
+
+    run_id: str
+    name: str
+    uri: str
+    curve_path: Path | None = None
+    _curve: list[dict[str, float]] = field(default_factory=list, repr=False)
+
+    def log_metrics(self, metrics: Mapping[str, Any], step: int | None = None) -> dict[str, float]:
+        """Log the numeric leaves of ``metrics`` (flattened with '.'); return what was logged."""
+        import time
+        from mlflow.entities import Metric
+        vals = numeric_items(metrics)
+        ts = int(time.time() * 1000)
+        ms = [Metric(k, v if math.isfinite(v) else float("nan"), ts, int(step or 0)) for k, v in vals.items()]
+        client = _client(self.uri)
+        for i in range(0, len(ms), 1000):
+            client.log_batch(self.run_id, metrics=ms[i:i + 1000])
+        return vals
+
+    def log_fn(self, metrics: Mapping[str, Any], step: int) -> None:
+        """Step-wise curves: to MLflow, and to the curve CSV (step + one column per metric) if any."""
+        vals = self.log_metrics(metrics, step)
+        if self.curve_path is not None:
+            self._curve.append({"step": float(step), **vals})
+
+    def log_metrics_json(self, path: str | os.PathLike[str], metrics: Mapping[str, Any]) -> None:
+        """Write the DVC metrics JSON and log the same dict's numeric leaves to MLflow."""
+        p = Path(path)
+        _atomic_write_text(p, json.dumps(metrics, indent=2, sort_keys=True, default=str) + "\n")
+        self.log_metrics(metrics)
+        self.log_artifact(p, "metrics")
+
+    def log_artifact(self, path: str | os.PathLike[str], artifact_path: str | None = None) -> None:
+        """A file (table, figure, video) or a whole folder."""
+        p = Path(path)
+        if not p.exists():
+            raise FileNotFoundError(f"artifact to log does not exist: {p}")
+        client = _client(self.uri)
+        if p.is_dir():
+            client.log_artifacts(self.run_id, str(p), artifact_path)
+        else:
+            client.log_artifact(self.run_id, str(p), artifact_path)
+
+    def log_checkpoint_model(self, model: Any, input_example: Any, name: str = "model",
+                             pip_requirements: list[str] | None = None,
+                             metadata: Mapping[str, Any] | None = None) -> str:
+        """Log a ``torch.nn.Module`` as an MLflow pytorch model; return its model URI.
+
+        ``input_example`` (numpy array or dict of arrays, what ``model(...)`` takes) gives the
+        signature; explicit ``pip_requirements`` skip MLflow's 13–20 s requirement inference.
+        """
+        import mlflow
+        import mlflow.pytorch
+        reqs = pip_requirements if pip_requirements is not None else _pinned(
+            ["torch", "torchvision", "open_clip_torch", "numpy"])
+        with _activated(self):
+            info = mlflow.pytorch.log_model(model, name=name, input_example=input_example,
+                                            pip_requirements=reqs, metadata=dict(metadata or {}))
+        return info.model_uri
+
+    def _write_curve(self) -> None:
+        if self.curve_path is None or not self._curve:
+            return
+        cols = ["step"] + sorted({k for row in self._curve for k in row} - {"step"})
+        lines = [",".join(cols)]
+        for row in self._curve:
+            lines.append(",".join(_fmt(row.get(c)) for c in cols))
+        _atomic_write_text(self.curve_path, "\n".join(lines) + "\n")
+
+
+def _fmt(v: float | None) -> str:
+    if v is None:
+        return ""
+    return str(int(v)) if float(v).is_integer() and abs(v) < 1e15 else repr(float(v))
+
+
+def _pinned(dists: list[str]) -> list[str]:
+    out = []
+    for d in dists:
+        with contextlib.suppress(importlib.metadata.PackageNotFoundError):
+            out.append(f"{d}=={importlib.metadata.version(d)}")
+    return out
+
+
+@contextlib.contextmanager
+def _activated(run: StageRun) -> Iterator[None]:
+    """Make ``run`` the fluent API's active run for calls (log_model) that only use the active run."""
+    import mlflow
+    active = mlflow.active_run()
+    if active is not None and active.info.run_id == run.run_id:
+        yield
+        return
+    mlflow.set_tracking_uri(run.uri)
+    with mlflow.start_run(run_id=run.run_id):
+        yield
+
+
+_CURRENT: list[StageRun] = []
+
+
+def current() -> StageRun:
+    if not _CURRENT:
+        raise RuntimeError("no active stage run: call this inside `with stage_run(...)`")
+    return _CURRENT[-1]
+
+
+def log_fn(metrics: Mapping[str, Any], step: int) -> None:
+    """The library's injected logger, bound to the active stage run."""
+    current().log_fn(metrics, step)
+
+
+def log_metrics_json(path: str | os.PathLike[str], metrics: Mapping[str, Any]) -> None:
+    current().log_metrics_json(path, metrics)
+
+
+def log_artifact(path: str | os.PathLike[str], artifact_path: str | None = None) -> None:
+    current().log_artifact(path, artifact_path)
+
+
+def log_checkpoint_model(model: Any, input_example: Any, name: str = "model", **kw: Any) -> str:
+    return current().log_checkpoint_model(model, input_example, name, **kw)
+
+
+def run_tags(stage: str, item: str | None, params: Mapping[str, Any], keys: list[str] | None,
+             parent: str | None) -> dict[str, str]:
+    g = git_info()
+    tags = {
+        "stage": stage,
+        "item": item or "",
+        "git.commit": g.commit,
+        "git.dirty": str(g.dirty).lower(),
+        "mlflow.source.git.commit": g.commit,
+        "params.hash": params_hash(params, keys),
+        "dvc.experiment": dvc_experiment() or "",
+    }
+    if "profile" in params:
+        tags["profile"] = str(params["profile"])
+    if os.environ.get("LADA_SEED"):
+        tags["seed"] = os.environ["LADA_SEED"]
+    if parent:
+        tags["mlflow.parentRunId"] = parent
+    return tags
+
+
+@contextlib.contextmanager
+def stage_run(stage: str, item: str | None, params: Mapping[str, Any], parent: str | None = None,
+              keys: list[str] | None = None, curve_path: str | os.PathLike[str] | None = None) -> Iterator[StageRun]:
+    """One MLflow run for one stage execution, named ``<stage>@<item>`` (``<stage>`` without an item).
+
+    ``params``: the params (``keys`` selects the dotted keys this stage uses, for the params and the
+    hash). ``parent``: the parent run id, default ``$LADA_PARENT_RUN_ID``. ``curve_path``: where the
+    step-wise metrics of :meth:`StageRun.log_fn` are written as CSV at the end. The store is checked
+    first; the run ends FAILED if the body raises.
+    """
+    uri = check_store()          # before importing mlflow (seconds): an unreachable store fails at once
+    import mlflow
+    exp = _experiment_id(uri)
+    parent = parent or os.environ.get(PARENT_ENV) or None
+    name = f"{stage}@{item}" if item else stage
+    chosen = select(params, keys)
+    mlflow.set_tracking_uri(uri)
+    with mlflow.start_run(experiment_id=exp, run_name=name,
+                          tags=run_tags(stage, item, params, keys, parent)) as active:
+        run = StageRun(active.info.run_id, name, uri, Path(curve_path) if curve_path else None)
+        _log_params(run, chosen)
+        _CURRENT.append(run)
+        try:
+            yield run
+        finally:
+            _CURRENT.pop()
+            run._write_curve()
+            if run.curve_path is not None and run.curve_path.exists():
+                run.log_artifact(run.curve_path, "curves")
+
+
+def _log_params(run: StageRun, params: Mapping[str, Any]) -> None:
+    from mlflow.entities import Param
+    flat = flatten(params)
+    ps = [Param(_key(k), (v if isinstance(v, str) else json.dumps(v, default=str))[:_PARAM_VALUE_MAX])
+          for k, v in flat.items()]
+    client = _client(run.uri)
+    for i in range(0, len(ps), _BATCH):
+        client.log_batch(run.run_id, params=ps[i:i + _BATCH])
+
+
+def start_parent(name: str, tags: Mapping[str, str] | None = None) -> str:
+    """Create the parent run that groups one ``dvc repro`` or one flow run, export its id in
+    ``$LADA_PARENT_RUN_ID`` for the stage processes, and return it. Checks the store first."""
+    uri = check_store()
+    exp = _experiment_id(uri)
+    g = git_info()
+    all_tags = {"stage": "parent", "git.commit": g.commit, "git.dirty": str(g.dirty).lower(),
+                "mlflow.source.git.commit": g.commit, "dvc.experiment": dvc_experiment() or "", **(tags or {})}
+    run = _client(uri).create_run(exp, run_name=name, tags=all_tags)
+    os.environ[PARENT_ENV] = run.info.run_id
+    return run.info.run_id
+
+
+def end_parent(run_id: str, status: str = "FINISHED") -> None:
+    """Close the parent run (``FINISHED``/``FAILED``/``KILLED``) and drop it from the environment."""
+    _client(tracking_uri()).set_terminated(run_id, status)
+    if os.environ.get(PARENT_ENV) == run_id:
+        del os.environ[PARENT_ENV]
+
+
+@contextlib.contextmanager
+def parent_run(name: str, tags: Mapping[str, str] | None = None) -> Iterator[str]:
+    """``with parent_run("repro") as run_id:`` — children started inside inherit the id via the env."""
+    previous = os.environ.get(PARENT_ENV)
+    run_id = start_parent(name, tags)
+    status = "FAILED"
+    try:
+        yield run_id
+        status = "FINISHED"
+    finally:
+        end_parent(run_id, status)
+        if previous is not None:
+            os.environ[PARENT_ENV] = previous

@@ -1,0 +1,192 @@
+"""pipeline.dvcfile (checked against DVC's own resolver) and the served ``ablations`` deployment run
+end to end with the real Prefect CLI on a toy git+DVC project."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+import yaml
+
+from pipeline.dvcfile import load_stages, upstream
+
+BIN = Path(sys.executable).parent
+
+# Trivial one-liners with the stage names of the real dvc.yaml. eval_* crash on their first attempt
+# (a marker outside the project records it), as a crashed eval shard would; the flow retries them.
+PARAMS = {"seed": 0, "variants": ["lada", "no_aw"], "benchmarks": ["libero", "mimicgen"],
+          "pretrain": {"steps": 3}, "eval": {"trials": 2}}
+WRITE = "import pathlib,sys; p=pathlib.Path(sys.argv[1]); p.parent.mkdir(parents=True,exist_ok=True); p.write_text(sys.argv[2])"
+
+def _dvc_yaml(crash: str) -> dict:
+    w = f'python -c "{WRITE}"'
+    return {"stages": {
+        "prepare": {"cmd": f"{w} data/prepared.txt ready", "outs": ["data/prepared.txt"]},
+        "pretrain": {"foreach": "${variants}", "do": {
+            "cmd": f"{w} models/pretrain/${{item}}.txt ${{item}}-${{pretrain.steps}}",
+            "deps": ["data/prepared.txt"], "params": ["pretrain.steps"],
+            "outs": ["models/pretrain/${item}.txt"]}},
+        "finetune": {"matrix": {"variant": "${variants}", "benchmark": "${benchmarks}"},
+                     "cmd": f"{w} models/finetune/${{item.variant}}-${{item.benchmark}}.txt ft",
+                     "deps": ["models/pretrain/${item.variant}.txt"],
+                     "outs": ["models/finetune/${item.variant}-${item.benchmark}.txt"]},
+        "eval_libero": {"foreach": "${variants}", "do": {
+            "cmd": f'python -c "{crash}" ${{item}}-libero && {w} reports/metrics/eval_libero@${{item}}.json '
+                   + "'{\"sr\": 0.5}'",
+            "deps": ["models/finetune/${item}-libero.txt"], "params": ["eval.trials"],
+            "metrics": [{"reports/metrics/eval_libero@${item}.json": {"cache": False}}]}},
+        "eval_mimicgen": {"foreach": "${variants}", "do": {
+            "cmd": f"{w} reports/metrics/eval_mimicgen@${{item}}.json " + "'{\"sr\": 0.25}'",
+            "deps": ["models/finetune/${item}-mimicgen.txt"],
+            "metrics": [{"reports/metrics/eval_mimicgen@${item}.json": {"cache": False}}]}},
+    }}
+
+
+def _crash_once(marker_dir: Path) -> str:
+    return (f"import pathlib,sys; m=pathlib.Path('{marker_dir}')/sys.argv[1]; "
+            "c=m.exists(); m.parent.mkdir(parents=True,exist_ok=True); m.write_text('x'); sys.exit(0 if c else 3)")
+
+
+def _toy_project(root: Path, markers: Path) -> None:
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "params.yaml").write_text(yaml.safe_dump(PARAMS))
+    (root / "dvc.yaml").write_text(yaml.safe_dump(_dvc_yaml(_crash_once(markers)), sort_keys=False, width=1000))
+    env = {**os.environ, "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t",
+           "GIT_COMMITTER_EMAIL": "t@t"}
+    for cmd in (["git", "init", "-q"], [str(BIN / "dvc"), "init", "-q"],
+                [str(BIN / "dvc"), "config", "core.analytics", "false"],
+                ["git", "add", "-A"], ["git", "commit", "-qm", "toy"]):
+        subprocess.run(cmd, cwd=root, check=True, env=env, capture_output=True)
+
+
+def test_dvcfile_matches_dvc_resolver(tmp_path):
+    root = tmp_path / "proj"
+    _toy_project(root, tmp_path / "markers")
+    ours = load_stages(root / "dvc.yaml", PARAMS)
+    from dvc.repo import Repo
+    with Repo(str(root)) as repo:
+        theirs = {s.name: s for s in repo.index.stages}
+    assert sorted(ours) == sorted(theirs)
+    for name, st in ours.items():
+        ref = theirs[name]
+        assert st.cmds == ([ref.cmd] if isinstance(ref.cmd, str) else list(ref.cmd)), name
+        assert sorted(st.deps) == sorted(str(d.def_path) for d in ref.deps if not d.def_path.endswith(".yaml")), name
+        assert sorted(o.path for o in st.outs) == sorted(str(o.def_path) for o in ref.outs), name
+    assert upstream(ours, "finetune@no_aw-mimicgen") == {"pretrain@no_aw"}
+    assert upstream(ours, "eval_libero@lada") == {"finetune@lada-libero"}
+    assert upstream(ours, "prepare") == set()
+    assert ours["eval_mimicgen@lada"].metrics == ["reports/metrics/eval_mimicgen@lada.json"]
+
+
+def test_ablation_plan_order_and_downstream_closure(tmp_path):
+    from pipeline.flows import _closure_downstream, _topological, stage_names
+    root = tmp_path / "proj"
+    _toy_project(root, tmp_path / "markers")
+    stages = load_stages(root / "dvc.yaml", PARAMS)
+    names = stage_names(["lada", "no_aw"], ["libero", "mimicgen"])
+    assert len(names) == 2 + 4 + 4 and set(names) <= set(stages)
+    plan = _topological(stages, list(reversed(names)))
+    for n in plan:                       # every stage after its upstream stages
+        assert all(plan.index(u) < plan.index(n) for u in upstream(stages, n) if u in plan), n
+    assert _closure_downstream(stages, plan, {"pretrain@no_aw"}) == {
+        "pretrain@no_aw", "finetune@no_aw-libero", "finetune@no_aw-mimicgen", "eval_libero@no_aw", "eval_mimicgen@no_aw"}
+    assert _closure_downstream(stages, plan, {"eval_libero@lada"}) == {"eval_libero@lada"}
+
+
+def test_dvcfile_reports_unresolvable_keys(tmp_path):
+    (tmp_path / "dvc.yaml").write_text("stages:\n  s:\n    cmd: echo ${missing.key}\n")
+    with pytest.raises(KeyError, match=r"stage s: cannot resolve \$\{missing.key\}"):
+        load_stages(tmp_path / "dvc.yaml", {"missing": {}})
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _get(url: str) -> dict:
+    with urllib.request.urlopen(url, timeout=10) as r:
+        return json.loads(r.read())
+
+
+@pytest.mark.slow
+def test_served_ablations_deployment_runs_stages_and_dvc_commits(tmp_path):
+    from pipeline.flows import _exists, launch, stop_pids
+    root = tmp_path / "proj"
+    markers = tmp_path / "markers"
+    _toy_project(root, markers)
+    port = _free_port()
+    env_keep = {k: os.environ.get(k) for k in ("PREFECT_HOME", "PREFECT_API_URL", "MLFLOW_TRACKING_URI")}
+    os.environ["PREFECT_HOME"] = str(tmp_path / "prefect")
+    os.environ.pop("PREFECT_API_URL", None)
+    os.environ.pop("MLFLOW_TRACKING_URI", None)    # the flow's parent run goes to <toy>/mlflow.db
+    rec = None
+    try:
+        rec = launch(root, port=port)
+        api = rec["api_url"]
+        assert rec["server_pid"] and rec["serve_pid"]
+        env = {**os.environ, "PREFECT_API_URL": api}
+        deadline = time.monotonic() + 90       # the serve process registers the deployment
+        while True:
+            r = subprocess.run([str(BIN / "prefect"), "deployment", "inspect", "ablations/ablations"],
+                               env=env, capture_output=True, text=True)
+            if r.returncode == 0:
+                break
+            assert time.monotonic() < deadline, (tmp_path / "prefect/serve.log").read_text()[-3000:]
+            time.sleep(1)
+        r = subprocess.run([str(BIN / "prefect"), "deployment", "run", "ablations/ablations",
+                            "--params", json.dumps({"variants": ["lada", "no_aw"]}),
+                            "--watch", "--watch-timeout", "300"],
+                           env=env, capture_output=True, text=True, timeout=330)
+        serve_log = (tmp_path / "prefect/serve.log").read_text()
+        m = re.search(r"UUID: ([0-9a-f-]{36})", r.stdout)
+        assert m, r.stdout + r.stderr
+        state = _get(f"{api}/flow_runs/{m.group(1)}")["state"]
+        assert state["type"] == "COMPLETED", (state, r.stdout[-2000:], serve_log[-4000:])
+        outs = sorted(p for p in (root / "models").rglob("*.txt"))
+        mtimes = [p.stat().st_mtime_ns for p in outs]
+        # The repro deployment: one `dvc repro` under its own parent run; nothing left to redo.
+        r = subprocess.run([str(BIN / "prefect"), "deployment", "run", "repro/repro", "--watch",
+                            "--watch-timeout", "200"], env=env, capture_output=True, text=True, timeout=230)
+        m = re.search(r"UUID: ([0-9a-f-]{36})", r.stdout)
+        assert m, r.stdout + r.stderr
+        assert _get(f"{api}/flow_runs/{m.group(1)}")["state"]["type"] == "COMPLETED", r.stdout[-2000:]
+        assert [p.stat().st_mtime_ns for p in outs] == mtimes and len(outs) == 6
+    finally:
+        if rec:
+            stop_pids([p for p in (rec["serve_pid"], rec["server_pid"]) if p])
+        for k, v in env_keep.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    for pid in (rec["serve_pid"], rec["server_pid"]):
+        assert not _exists(pid), f"pid {pid} still running"
+
+    stages = load_stages(root / "dvc.yaml", PARAMS)
+    expected = [n for n in stages if n != "prepare"]
+    for name in expected + ["prepare"]:
+        for out in stages[name].outs:
+            assert (root / out.path).exists(), f"{name}: {out.path} missing"
+    assert (root / "models/pretrain/no_aw.txt").read_text() == "no_aw-3"
+    assert json.loads((root / "reports/metrics/eval_libero@lada.json").read_text()) == {"sr": 0.5}
+    assert sorted(p.name for p in markers.iterdir()) == ["lada-libero", "no_aw-libero"]   # crashed, retried
+    st = subprocess.run([str(BIN / "dvc"), "status", "--json"], cwd=root, capture_output=True, text=True, check=True)
+    assert json.loads(st.stdout or "{}") == {}, st.stdout
+    lock = yaml.safe_load((root / "dvc.lock").read_text())["stages"]
+    assert set(expected) | {"prepare"} <= set(lock)
+    # Each flow run was grouped under one MLflow parent run in the project's sqlite store.
+    import sqlite3
+    with sqlite3.connect(root / "mlflow.db") as db:
+        rows = sorted(db.execute("select name, status from runs").fetchall())
+    assert len(rows) == 2 and rows[0][0].startswith("ablations@") and rows[1][0] == "repro"
+    assert {status for _, status in rows} == {"FINISHED"}

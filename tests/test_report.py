@@ -1,0 +1,254 @@
+"""lada.reported (checked against the paper's LaTeX), lada.report tables/figures, and `lada tables`."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lada import report as Rp
+from lada import reported as R
+
+PAPER = Path(__file__).resolve().parents[1].parent / "shared" / "paper" / "lada.tex"
+
+
+def _block(k: int, n: int) -> dict:
+    lo, hi = Rp.wilson_interval(k, n)
+    return {"episodes": n, "successes": k, "success_rate": k / n, "ci95": [float(lo), float(hi)]}
+
+
+def _libero(variant: str, ks: dict[str, int], n: int = 10, **meta) -> dict:
+    return {"benchmark": "libero", "variant": variant, "profile": "default (small-scale)",
+            "commit": "0123456789abcdef", "dirty": False, "date": "2026-12-13T10:00:00+00:00",
+            "per_suite": {s: _block(k, n) for s, k in ks.items()}, **meta}
+
+
+def _paper_rows(label: str) -> list[list[str]]:
+    tex = PAPER.read_text()
+    body = tex[tex.index(f"\\label{{{label}}}"):]
+    body = body[:body.index("\\end{tabular}")]
+    rows = []
+    for line in body.splitlines():
+        if "&" not in line or "textbf{Model}" in line or "Spatial}" in line or "C\\_D0" in line:
+            continue
+        line = re.sub(r"\\cite\{[^}]*\}", "", line)
+        line = re.sub(r"\\(textbf|underline)\{([^}]*)\}", r"\2", line)
+        line = line.replace("\\hline", "").replace("\\%", "").replace("\\\\", "").replace("$\\pi$", "π")
+        cells = [c.strip() for c in line.split("&")]
+        if cells[0] == "" and "Simulation" in line:
+            continue
+        rows.append(cells)
+    return rows
+
+
+@pytest.mark.skipif(not PAPER.exists(), reason="paper source not present")
+@pytest.mark.parametrize("label, rows, has_params", [
+    ("tab:libero_results", R.LIBERO, True), ("tab:mimicgen_results", R.MIMICGEN, False),
+    ("tab:ablation_libero", R.ABLATION, False)])
+def test_reported_numbers_match_the_paper_source(label, rows, has_params):
+    paper = _paper_rows(label)
+    assert len(paper) == len(rows)
+    for cells, row in zip(paper, rows):
+        name = cells[0].replace("Ours (LaDA)", "LaDA").replace("Ours", "LaDA").replace("\\_", "_")
+        assert name == row.model
+        nums = cells[2:] if has_params else cells[1:]
+        if has_params:
+            assert cells[1] == (row.params or "/")
+        assert [float(x) for x in nums] == [*row.values, row.avg], row.model
+
+
+def test_wilson_interval_known_values_and_matches_the_evaluator():
+    lo, hi = Rp.wilson_interval(np.array([0, 5, 10, 49]), np.array([10, 10, 10, 50]))
+    z2 = 1.96 ** 2       # closed forms at the edges: k=0 -> hi = z²/(n+z²); k=n -> lo = n/(n+z²)
+    np.testing.assert_allclose(lo, [0.0, 0.23659, 10 / (10 + z2), 0.89504], atol=2e-5)
+    np.testing.assert_allclose(hi, [z2 / (10 + z2), 0.76341, 1.0, 0.99646], atol=2e-5)
+    assert (lo >= 0).all() and (hi <= 1).all()
+    from lada.sim.rollout import wilson_interval
+    for k, n in [(0, 10), (3, 7), (50, 50)]:
+        np.testing.assert_allclose(Rp.wilson_interval(k, n), wilson_interval(k, n), atol=1e-12)
+
+
+def test_tables_put_measured_rows_beside_reported_and_dash_missing():
+    metrics = [_libero("lada", {"libero_spatial": 5, "libero_object": 7, "libero_goal": 3, "libero_10": 1}),
+               _libero("no_aw", {"libero_spatial": 4, "libero_goal": 2})]
+    tables = Rp.build_tables(metrics, variants=("lada", "no_scl", "no_aw", "clip_rt"))
+    md, tex = tables["libero"]
+    lines = [ln for ln in md.splitlines() if ln.startswith("|")]
+    widths = {ln.count("|") - ln.count("\\|") for ln in lines}
+    assert widths == {9}                                          # 8 columns in every row
+    reported = [ln for ln in lines if "| reported |" in ln]
+    measured = [ln for ln in lines if "measured" in ln]
+    assert len(reported) == len(R.LIBERO) and len(measured) == 4
+    assert lines.index(reported[-1]) < lines.index(measured[0])   # the two blocks never interleave
+    lada = next(ln for ln in measured if ln.startswith("| **LaDA**"))
+    assert "50.0 (23.7–76.3)" in lada and "default (small-scale) · 0123456 · 2026-12-13" in lada
+    assert "40.0 (" in lada                                        # pooled Avg: 16 of 40
+    no_aw = next(ln for ln in measured if "w/o AW" in ln)
+    cells = [c.strip() for c in no_aw.strip("|").split("|")]
+    assert cells[4] == "—" and cells[7] == "—" and cells[-1] == "—"  # Object, Long missing -> no Avg
+    assert not any(c.startswith("0.0") for c in cells)
+    assert "never read it as 0" in md
+    assert "CLIP-RT\\*" in md                                      # escaped for GitHub Markdown
+    ab_md, _ = tables["ablation"]
+    ours = [ln for ln in ab_md.splitlines() if "(ours)" in ln]
+    assert [re.match(r"\| \*\*(.+?)\*\*", ln).group(1) for ln in ours] == ["w/o SCL", "w/o AW", "LaDA"]
+    mg_md, _ = tables["mimicgen"]
+    assert mg_md.count("measured · not run") == 4 and "| Phoenix | reported | 94 | 48 |" in mg_md
+
+
+def _check_latex(tex: str, ncols: int) -> None:
+    assert tex.count("\\begin{") == tex.count("\\end{")
+    for env in re.findall(r"\\begin\{(\w+\*?)\}", tex):
+        assert tex.count(f"\\begin{{{env}}}") == tex.count(f"\\end{{{env}}}"), env
+    depth = 0
+    for ch in tex.replace("\\{", "").replace("\\}", ""):
+        depth += {"{": 1, "}": -1}.get(ch, 0)
+        assert depth >= 0
+    assert depth == 0
+    for cmd in ("\\toprule", "\\midrule", "\\bottomrule"):
+        assert cmd in tex
+    spec = re.search(r"\\begin\{tabular\}\{([lcr]+)\}", tex).group(1)
+    assert len(spec) == ncols
+    rows = [ln for ln in tex.splitlines() if ln.endswith("\\\\")]
+    assert rows and all(ln.count("&") - ln.count("\\&") == ncols - 1 for ln in rows)
+    text = re.sub(r"\\label\{[^}]*\}", "", tex)          # labels may hold "_"
+    assert not re.search(r"(?<!\\)[%_#&]", text.replace("\\_", "").replace("\\%", "").replace("\\#", "")
+                         .replace("&", "")), "unescaped special character"
+
+
+@pytest.mark.parametrize("name, ncols", [("libero", 8), ("mimicgen", 12), ("ablation", 7)])
+def test_latex_tables_are_well_formed_and_compile_if_pdflatex(tmp_path, name, ncols):
+    metrics = [_libero("lada", {"libero_spatial": 5, "libero_goal": 3}),
+               {"benchmark": "mimicgen", "variant": "clip_rt", "profile": "p_1", "commit": "abc", "dirty": True,
+                "date": "2026-12-13", "per_suite": {"Stack_D0": _block(2, 4), "Coffee_D1": _block(0, 4)}}]
+    _, tex = Rp.build_tables(metrics)[name]
+    _check_latex(tex, ncols)
+    if name == "mimicgen":
+        assert "\\begin{table*}" in tex and "abc+dirty" in tex and "p\\_1" in tex
+    if name == "libero":
+        assert "$\\pi$-FAST" in tex
+    if shutil.which("pdflatex") is None:
+        return
+    doc = tmp_path / "t.tex"
+    doc.write_text("\\documentclass{article}\\usepackage[utf8]{inputenc}\\usepackage{booktabs}\n"
+                   "\\begin{document}\n" + tex + "\\end{document}\n")
+    r = subprocess.run(["pdflatex", "-interaction=nonstopmode", "-halt-on-error", doc.name], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout[-3000:]
+
+
+def test_bad_metrics_block_names_the_file(tmp_path):
+    (tmp_path / "eval_libero@lada.json").write_text(json.dumps(
+        {"benchmark": "libero", "variant": "lada", "per_suite": {"libero_goal": {"success_rate": 0.5}}}))
+    (tmp_path / "pretrain.json").write_text(json.dumps({"loss": 1.0}))     # not an eval summary: skipped
+    metrics = Rp.load_metrics(tmp_path)
+    assert len(metrics) == 1
+    with pytest.raises(ValueError, match=r"eval_libero@lada.json:libero_goal"):
+        Rp.build_tables(metrics)
+    (tmp_path / "broken.json").write_text("{")
+    with pytest.raises(ValueError, match="broken.json is not valid JSON"):
+        Rp.load_metrics(tmp_path)
+
+
+def test_figures_and_curves(tmp_path):
+    gen = {"benchmark": "generalization", "variant": "lada",
+           "settings": {"cross_task": {str(r): _block(i, 10) for i, r in enumerate(R.GENERALIZATION_RATIOS)}}}
+    mt = {"benchmark": "mimicgen_multitask", "variant": "clip_rt",
+          "modes": {"single": {"Stack": _block(3, 5)}, "multi": {"Stack": _block(4, 5), "Threading": _block(0, 5)}}}
+    for p in (Rp.plot_generalization([gen], tmp_path / "g.png"), Rp.plot_mimicgen_multitask([mt], tmp_path / "m.png"),
+              Rp.plot_generalization([], tmp_path / "empty.png")):
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    (tmp_path / "c.csv").write_text("step,loss,w_il\n0,1.5,0.5\n10,1.0,\n20,0.5,0.25\n")
+    c = Rp.read_curve(tmp_path / "c.csv")
+    np.testing.assert_array_equal(c["step"], [0, 10, 20])
+    assert np.isnan(c["w_il"][1]) and c["loss"][2] == 0.5
+    assert Rp.plot_curves({"pretrain@lada": c}, tmp_path / "curves.png").stat().st_size > 1000
+    (tmp_path / "bad.csv").write_text("epoch,loss\n0,1\n")
+    with pytest.raises(ValueError, match="bad.csv must start with a header"):
+        Rp.read_curve(tmp_path / "bad.csv")
+    pts = np.random.default_rng(0).normal(size=(60, 2))
+    assert Rp.plot_tsne(pts, np.repeat(["a", "b", "c"], 20), tmp_path / "tsne.png").exists()
+    with pytest.raises(ValueError, match="points must be"):
+        Rp.plot_tsne(pts[:, :1], np.zeros(60), tmp_path / "x.png")
+
+
+def test_lada_tables_cli_writes_every_output_and_logs_them(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+    from pipeline.cli import app
+    metrics_dir = tmp_path / "reports" / "metrics"
+    metrics_dir.mkdir(parents=True)
+    (metrics_dir / "eval_libero@lada.json").write_text(json.dumps(_libero("lada", {"libero_goal": 6})))
+    curves = tmp_path / "reports" / "curves"
+    curves.mkdir()
+    (curves / "pretrain@lada.csv").write_text("step,loss\n0,1\n1,0.5\n")
+    (tmp_path / "params.yaml").write_text("variants: [lada, clip_rt]\nprofile: default (small-scale)\n")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("LADA_ROOT", raising=False)
+    monkeypatch.delenv("LADA_PARENT_RUN_ID", raising=False)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlflow.db")
+    r = CliRunner().invoke(app, ["tables", "--metrics-dir", str(metrics_dir), "--curves-dir", str(curves),
+                                 "--out", str(tmp_path / "reports")])
+    assert r.exit_code == 0, r.output + repr(r.exception)
+    for rel in ["tables/libero.md", "tables/libero.tex", "tables/mimicgen.md", "tables/mimicgen.tex",
+                "tables/ablation.md", "tables/ablation.tex", "figures/generalization.png",
+                "figures/mimicgen_multitask.png", "figures/curves_pretrain.png"]:
+        assert (tmp_path / "reports" / rel).stat().st_size > 0, rel
+    md = (tmp_path / "reports/tables/libero.md").read_text()
+    assert re.findall(r"^\| \*\*(.+?)\*\* \(ours\)", md, re.M) == ["LaDA", "CLIP-RT\\*"]
+    import sqlite3
+    with sqlite3.connect(tmp_path / "mlflow.db") as db:
+        (run_id, name), = db.execute("select run_uuid, name from runs").fetchall()
+    assert name == "tables"
+    arts = sorted(p.name for p in (tmp_path / "mlartifacts").glob(f"{run_id}/artifacts/*/*"))
+    assert "libero.tex" in arts and "generalization.png" in arts and len(arts) == 9
+
+
+@pytest.mark.slow
+def test_eval_stage_summary_feeds_the_tables(tmp_path, monkeypatch):
+    """`lada eval` on a real (tiny) checkpoint and one short MimicGen rollout, then `lada tables`:
+    the evaluator's summary format is what the report reads."""
+    import sys
+    import torch
+    from typer.testing import CliRunner
+    from pipeline.cli import app
+    sys.path.insert(0, str(Path(__file__).parent))
+    from train_fixtures import FinetuneItems
+    from lada.train import FinetuneConfig, finetune
+
+    torch.set_num_threads(1)
+    finetune(FinetuneConfig(objective="l1", model={"chunk": 4}, batch_size=8, steps=2, eval_every=100,
+                            eval_batches=1, checkpoint_every=100, optim={"warmup_steps": 1}),
+             tmp_path / "ft", train_data=FinetuneItems(16, chunk=4), heldout_data=FinetuneItems(8, chunk=4, seed=1))
+    (tmp_path / "params.yaml").write_text(
+        "profile: test (tiny)\nvariants: [lada]\n"
+        "eval: {mimicgen: {trials: 1, workers: 0, protocol: {max_steps: 8, num_wait_steps: 2}}}\n")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("LADA_ROOT", raising=False)
+    monkeypatch.delenv("LADA_PARENT_RUN_ID", raising=False)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlflow.db")
+    r = CliRunner().invoke(app, ["eval", "--benchmark", "mimicgen", "--checkpoint", str(tmp_path / "ft/model.pt"),
+                                 "--variant", "lada", "--suites", "Stack_D0", "--out", "evals/mimicgen/lada"])
+    assert r.exit_code == 0, r.output + repr(r.exception)
+    summary = json.loads((tmp_path / "reports/metrics/eval_mimicgen@lada.json").read_text())
+    assert summary["benchmark"] == "mimicgen" and summary["variant"] == "lada" and summary["profile"] == "test (tiny)"
+    assert summary["per_suite"]["Stack_D0"]["episodes"] == 1
+    assert json.loads((tmp_path / "evals/mimicgen/lada/summary.json").read_text()) == summary
+    r = CliRunner().invoke(app, ["tables"])
+    assert r.exit_code == 0, r.output + repr(r.exception)
+    md = (tmp_path / "reports/tables/mimicgen.md").read_text()
+    row = next(ln for ln in md.splitlines() if ln.startswith("| **LaDA** (ours)"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[1].startswith("measured · test (tiny) · ")
+    assert cells[4] in ("0.0 (0.0–79.3)", "100.0 (20.7–100.0)")          # S_D0: one episode
+    assert cells[2] == "—" and cells[-1] == "—"                           # C_D0 not run, so no Avg
+    import sqlite3
+    with sqlite3.connect(tmp_path / "mlflow.db") as db:
+        names = sorted(n for (n,) in db.execute("select name from runs"))
+        keys = {k for (k,) in db.execute("select distinct key from latest_metrics")}
+    assert names == ["eval_mimicgen@lada", "tables"]
+    assert {"per_suite.Stack_D0.success_rate", "per_suite.Stack_D0.ci95.1", "episodes_done"} <= keys

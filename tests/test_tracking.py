@@ -1,0 +1,177 @@
+"""pipeline.tracking and pipeline.params: run naming, tags, parent link, metrics JSON == MLflow metrics,
+and the fail-fast check of an unreachable store."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from pipeline import params as P
+from pipeline import tracking as T
+
+VENV_BIN = Path(sys.executable).parent
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _stop(proc: subprocess.Popen, timeout: float = 15.0) -> None:
+    """Stop a server we started (its own process group: uvicorn forks workers) by its pid."""
+    if proc.poll() is not None:
+        return
+    pgid = os.getpgid(proc.pid)
+    os.killpg(pgid, signal.SIGTERM)
+    try:
+        proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(pgid, signal.SIGKILL)
+        proc.wait(5)
+
+
+def _post(url: str, body: dict) -> dict:
+    req = urllib.request.Request(url, json.dumps(body).encode(), {"Content-Type": "application/json"})
+    with urllib.request.urlopen(req, timeout=10) as r:
+        return json.loads(r.read())
+
+
+def test_params_hash_is_order_independent_and_selects_keys(tmp_path, monkeypatch):
+    a = {"x": {"b": 2, "a": 1}, "y": [1, 2], "z": "s"}
+    b = {"z": "s", "y": [1, 2], "x": {"a": 1, "b": 2}}
+    assert P.params_hash(a) == P.params_hash(b)
+    assert P.params_hash(a, ["x.a"]) == P.params_hash({"x": {"a": 1}})
+    assert P.params_hash(a, ["x.a"]) != P.params_hash(a, ["x.b"])
+    with pytest.raises(KeyError, match="x.c"):
+        P.params_hash(a, ["x.c"])
+    (tmp_path / "params.yaml").write_text("seed: 1\nmodel: {dim: 8, depth: 2}\n")
+    (tmp_path / "paper.yaml").write_text("model: {dim: 768}\n")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("LADA_ROOT", raising=False)
+    monkeypatch.setenv("LADA_SEED", "5")
+    p = P.load_params(overlay="paper.yaml")
+    assert p == {"seed": 5, "model": {"dim": 768, "depth": 2}}
+
+
+def test_unreachable_http_store_fails_at_start_before_compute(monkeypatch):
+    port = _free_port()            # nothing listens there
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"http://127.0.0.1:{port}")
+    computed = []
+    t0 = time.monotonic()
+    with pytest.raises(T.TrackingStoreUnavailable, match=f"127.0.0.1:{port} is unreachable"):
+        with T.stage_run("pretrain", "lada", {"a": 1}):
+            computed.append(1)
+    assert not computed
+    assert time.monotonic() - t0 < 5
+
+
+def test_unwritable_sqlite_store_fails_at_start(tmp_path, monkeypatch):
+    # A regular file where the database's folder should be: unwritable even for root.
+    (tmp_path / "blocker").write_text("")
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/blocker/sub/mlflow.db")
+    with pytest.raises(T.TrackingStoreUnavailable, match="cannot write"):
+        with T.stage_run("eval_libero", "lada", {}):
+            pytest.fail("the body ran")
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"{tmp_path}/plain/path")
+    with pytest.raises(T.TrackingStoreUnavailable, match="file store"):
+        T.check_store()
+
+
+def test_numeric_items_flattens_and_drops_non_metrics():
+    got = T.numeric_items({"suite": {"libero_goal": {"success_rate": 0.5, "n": 10}}, "variant": "lada",
+                           "ok": True, "task": {"put bowl (1)": 1}, "none": None, "ci95": [0.25, 0.75],
+                           "suites": ["libero_goal"], "long": [1, 2, 3, 4, 5, 6, 7]})
+    assert got == {"suite.libero_goal.success_rate": 0.5, "suite.libero_goal.n": 10.0, "ok": 1.0,
+                   "task.put bowl _1_": 1.0, "ci95.0": 0.25, "ci95.1": 0.75}
+
+
+@pytest.mark.slow
+def test_two_stage_pipeline_against_a_real_mlflow_server(tmp_path, monkeypatch):
+    port = _free_port()
+    env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false", "MLFLOW_DISABLE_TELEMETRY": "true"}
+    log = open(tmp_path / "server.log", "w")
+    server = subprocess.Popen(
+        [str(VENV_BIN / "mlflow"), "server", "--backend-store-uri", f"sqlite:///{tmp_path}/mlflow.db",
+         "--artifacts-destination", str(tmp_path / "art"), "--host", "127.0.0.1", "--port", str(port),
+         "--workers", "1"],
+        env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    uri = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 90
+        while True:
+            try:
+                T.check_store(uri, timeout=1)
+                break
+            except T.TrackingStoreUnavailable:
+                assert server.poll() is None, (tmp_path / "server.log").read_text()[-3000:]
+                assert time.monotonic() < deadline, "mlflow server did not start in 90 s"
+                time.sleep(0.5)
+        monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+        monkeypatch.setenv("LADA_MLFLOW_EXPERIMENT", "pipeline-test")
+        monkeypatch.delenv(T.PARENT_ENV, raising=False)
+        monkeypatch.setenv("DVC_EXP_NAME", "exp-test")
+        params = {"seed": 3, "pretrain": {"steps": 3, "lr": 0.001}, "eval": {"trials": 2}}
+        metrics_path = tmp_path / "reports" / "metrics" / "eval_libero@lada.json"
+        eval_metrics = {"variant": "lada", "suite": {"libero_goal": {"success_rate": 0.5, "ci_low": 0.1,
+                                                                     "ci_high": 0.9, "n": 4}}}
+        with T.parent_run("repro") as parent_id:
+            assert os.environ[T.PARENT_ENV] == parent_id
+            with T.stage_run("pretrain", "lada", params, keys=["seed", "pretrain"],
+                             curve_path=tmp_path / "reports/curves/pretrain@lada.csv") as run:
+                for step in range(3):
+                    T.log_fn({"loss": {"il": 1.0 / (step + 1), "cl": 2.0}, "w_il": 0.25 * step}, step)
+            pretrain_id = run.run_id
+            # The second stage gets its parent from the environment, as a `dvc repro` child would.
+            with T.stage_run("eval_libero", "lada", params, keys=["eval"]) as run2:
+                T.log_metrics_json(metrics_path, eval_metrics)
+        assert T.PARENT_ENV not in os.environ
+
+        exp = json.loads(urllib.request.urlopen(
+            f"{uri}/api/2.0/mlflow/experiments/get-by-name?experiment_name=pipeline-test", timeout=10).read())
+        exp_id = exp["experiment"]["experiment_id"]
+        runs = _post(f"{uri}/api/2.0/mlflow/runs/search", {"experiment_ids": [exp_id], "max_results": 100})["runs"]
+        by_name = {r["info"]["run_name"]: r for r in runs}
+        assert sorted(by_name) == ["eval_libero@lada", "pretrain@lada", "repro"]
+        assert all(r["info"]["status"] == "FINISHED" for r in runs)
+        commit = P.git_info().commit
+        for name, stage, keys in [("pretrain@lada", "pretrain", ["seed", "pretrain"]),
+                                  ("eval_libero@lada", "eval_libero", ["eval"])]:
+            r = by_name[name]
+            tags = {t["key"]: t["value"] for t in r["data"]["tags"]}
+            assert tags["stage"] == stage and tags["item"] == "lada"
+            assert tags["mlflow.parentRunId"] == parent_id
+            assert tags["git.commit"] == commit and tags["git.dirty"] in ("true", "false")
+            assert tags["params.hash"] == P.params_hash(params, keys)
+            assert tags["dvc.experiment"] == "exp-test"
+        pre = {m["key"]: m["value"] for m in by_name["pretrain@lada"]["data"]["metrics"]}
+        assert pre == {"loss.il": pytest.approx(1 / 3), "loss.cl": 2.0, "w_il": 0.5}   # latest values
+        pre_params = {p["key"]: p["value"] for p in by_name["pretrain@lada"]["data"]["params"]}
+        assert pre_params == {"seed": "3", "pretrain.steps": "3", "pretrain.lr": "0.001"}
+        hist = json.loads(urllib.request.urlopen(
+            f"{uri}/api/2.0/mlflow/metrics/get-history?run_id={pretrain_id}&metric_key=loss.il", timeout=10).read())
+        assert [(m["step"], round(m["value"], 4)) for m in hist["metrics"]] == [(0, 1.0), (1, 0.5), (2, 0.3333)]
+        # The DVC metrics JSON and the MLflow metrics are the same dict.
+        on_disk = json.loads(metrics_path.read_text())
+        assert on_disk == eval_metrics
+        ev = {m["key"]: m["value"] for m in by_name["eval_libero@lada"]["data"]["metrics"]}
+        assert ev == T.numeric_items(on_disk) == {"suite.libero_goal.success_rate": 0.5, "suite.libero_goal.ci_low": 0.1,
+                                                  "suite.libero_goal.ci_high": 0.9, "suite.libero_goal.n": 4.0}
+        curve = (tmp_path / "reports/curves/pretrain@lada.csv").read_text().splitlines()
+        assert curve[0] == "step,loss.cl,loss.il,w_il" and curve[3].startswith("2,2,0.333")
+        arts = json.loads(urllib.request.urlopen(
+            f"{uri}/api/2.0/mlflow/artifacts/list?run_id={run2.run_id}&path=metrics", timeout=10).read())
+        assert [f["path"] for f in arts["files"]] == ["metrics/eval_libero@lada.json"]
+    finally:
+        _stop(server)
+        log.close()
+    assert server.poll() is not None
