@@ -68,6 +68,6 @@ def test_cli_label(tmp_path):
     res = CliRunner().invoke(app, ["label", "--frames", str(tmp_path / "f"), "--out", str(tmp_path / "l"),
                                    "--no-figure"])
     assert res.exit_code == 0, res.output
-    assert "labelled" in res.output and (tmp_path / "l" / "vocab.json").exists()
+    assert "labelled" in res.output and (tmp_path / "l" / "f" / "vocab.json").exists()
     res = CliRunner().invoke(app, ["label", "--frames", str(tmp_path / "nothing"), "--out", str(tmp_path / "l2")])
     assert res.exit_code != 0 and "part-*.parquet" in res.output

@@ -32,6 +32,9 @@ def ingest(
     from lada.data.oxe import get_entry, load_entry
     from lada.data.rlds import RldsError
 
+    from pipeline import tracking
+    from pipeline.params import load_params
+
     params = _params_section("ingest")
     if image_size is not None:
         params["image_size"] = image_size
@@ -42,7 +45,10 @@ def ingest(
         spec = load_entry(entry) if entry is not None else get_entry(dataset)
         if entry is not None and spec.name != dataset:
             spec = type(spec).from_dict(dataset, {**spec.__dict__, "name": dataset})
-        manifest = run(source, spec, out, dataset=name, cfg=cfg)
+        with tracking.stage_run("ingest", name or dataset, {"ingest": params, "entry": spec.name}) as tr:
+            manifest = run(source, spec, out, dataset=name, cfg=cfg)
+            tr.log_metrics({k: manifest[k] for k in ("episodes_in", "episodes_written",
+                                                      "episodes_quarantined", "frames_written")})
     except (RldsError, KeyError, ValueError, FileNotFoundError) as e:
         typer.echo(f"ingest failed: {e}", err=True)
         raise typer.Exit(code=2) from e
@@ -52,21 +58,30 @@ def ingest(
 
 
 def label(
-    frames: Path = typer.Option(..., help="frames directory written by `lada ingest`"),
-    out: Path = typer.Option(..., help="output directory for labelled frames"),
-    no_figure: bool = typer.Option(False, "--no-figure", help="skip the PNG histogram"),
+    frames: list[Path] = typer.Option(..., help="frames directories written by `lada ingest` (repeatable)"),
+    out: Path = typer.Option(..., help="parent directory: each input is labelled into <out>/<input name>"),
+    no_figure: bool = typer.Option(False, "--no-figure", help="skip the PNG histograms"),
 ) -> None:
     """Add translation/rotation/gripper ids and descriptions (params section `primitives`)."""
     from lada.data.label import label_frames
     from lada.primitives import PrimitiveSpec
+    from pipeline import tracking
 
+    names = [f.name for f in frames]
+    if len(set(names)) != len(names):
+        raise typer.BadParameter(f"frames directories must have distinct names, got {names}")
     try:
         spec = PrimitiveSpec.from_params(_params_section("primitives"))
-        manifest = label_frames(frames, out, spec, figure=not no_figure)
+        with tracking.stage_run("label", None, {"primitives": spec.to_dict()}) as tr:
+            for f in frames:
+                manifest = label_frames(f, out / f.name, spec, figure=not no_figure)
+                tr.log_metrics({f"{f.name}.rows": manifest["rows"]})
+                for png in sorted((out / f.name).glob("*.png")):
+                    tr.log_artifact(png, f"figures/{f.name}")
+                typer.echo(f"labelled {manifest['rows']} frames in {len(manifest['parts'])} parts -> {out / f.name}")
     except (ValueError, FileNotFoundError) as e:
         typer.echo(f"label failed: {e}", err=True)
         raise typer.Exit(code=2) from e
-    typer.echo(f"labelled {manifest['rows']} frames in {len(manifest['parts'])} parts -> {out}")
 
 
 COMMANDS = {"ingest": ingest, "label": label}

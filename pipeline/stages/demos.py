@@ -37,6 +37,7 @@ def demos(
     frame_stride: int = typer.Option(1, help="render and keep every k-th step"),
     wrist: bool = typer.Option(False, help="also render the wrist camera"),
     image_encoding: str = typer.Option("jpeg", help="jpeg or png"),
+    metrics: Optional[Path] = typer.Option(None, help="metrics JSON (default reports/metrics/demos@<suite>.json)"),
     report: bool = typer.Option(False, "--report", help="run the expert on init states, write nothing"),
     inits: Optional[str] = typer.Option(None, help="with --report: init indices, e.g. 0-9 (default all)"),
 ) -> None:
@@ -73,11 +74,15 @@ def demos(
         raise typer.BadParameter("--out is required unless --report")
     cfg = D.DemoConfig(per_task=per_task, workers=workers, image_size=image_size, frame_stride=frame_stride,
                        wrist=wrist, image_encoding=image_encoding)
-    with bar:
+    from pipeline import tracking
+
+    with tracking.stage_run("demos", suite, {"demos": {**cfg.__dict__, "tasks": tasks}}) as run, bar:
         jobs = {"record": bar.add_task(f"{suite} record", total=None),
                 "render": bar.add_task(f"{suite} render", total=None)}
         stats = D.generate(suite, out, cfg, task_ids, progress=lambda stage, r: bar.advance(jobs[stage]))
-    console.print(json.dumps({k: stats[k] for k in ("suite", "episodes", "failed", "steps", "dataset_dir")}))
+        summary = {k: stats[k] for k in ("suite", "episodes", "failed", "steps", "dataset_dir")}
+        run.log_metrics_json(metrics or Path("reports/metrics") / f"demos@{suite}.json", summary)
+    console.print(json.dumps(summary))
 
 
 COMMANDS = {"demos": demos}

@@ -31,6 +31,40 @@ def _suites_for(benchmark: str, suites: list[str] | None, section: dict[str, Any
     return chosen
 
 
+def provenance(params: dict[str, Any]) -> dict[str, Any]:
+    """What every measured table row carries: profile, commit, dirty flag and date."""
+    from pipeline.params import git_info
+
+    g = git_info()
+    return {"profile": str(params.get("profile") or "unknown profile"), "commit": g.commit, "dirty": g.dirty,
+            "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
+
+
+def run_evaluation(checkpoint: Path, tasks: list[Any], section: dict[str, Any], out: Path, run: Any,
+                   trials: int | None, workers: int) -> dict[str, Any]:
+    """Roll one checkpoint out on ``tasks`` (resumable, records in ``out/episodes.parquet``)."""
+    # Imported after the store check: the stage fails before any simulator is built.
+    from lada.policy import load_policy
+    from lada.sim.rollout import evaluate
+
+    out.mkdir(parents=True, exist_ok=True)
+    n_videos = int(section.get("videos_per_task") or 0)
+    video_dir = out / "videos" if n_videos > 0 else None
+    done = [0]
+
+    def progress(rec: dict[str, Any]) -> None:
+        done[0] += 1
+        run.log_fn({"episodes_done": done[0], "success": float(rec["success"])}, done[0])
+
+    summary = evaluate(functools.partial(load_policy, str(checkpoint)), tasks,
+                       protocol=section.get("protocol") or None, workers=workers,
+                       out_parquet=out / "episodes.parquet", inits=list(range(int(trials))) if trials else None,
+                       video_dir=video_dir, videos_per_task=n_videos, progress=progress)
+    if video_dir is not None and video_dir.exists():
+        run.log_artifact(video_dir, "videos")
+    return summary
+
+
 def eval(  # noqa: A001 -- the stage is called `lada eval`
     benchmark: str = typer.Option(..., help="libero | mimicgen"),
     checkpoint: Path = typer.Option(..., help="fine-tuned checkpoint (models/finetune/<variant>-<benchmark>/model.pt)"),
@@ -40,6 +74,7 @@ def eval(  # noqa: A001 -- the stage is called `lada eval`
     metrics: Optional[Path] = typer.Option(None, help="DVC metrics JSON (default reports/metrics/eval_<benchmark>@<variant>.json)"),
     trials: Optional[int] = typer.Option(None, help="init states per task (default: params, else all 50)"),
     workers: Optional[int] = typer.Option(None, help="rollout processes (default: params, else CPU count)"),
+    tasks: Optional[str] = typer.Option(None, help="task ids within each suite, e.g. 0,1 (default: params eval.<benchmark>.tasks, else all)"),
 ) -> None:
     """Evaluate one checkpoint: per-task and per-suite success with Wilson 95% intervals."""
     if benchmark not in BENCHMARKS:
@@ -47,7 +82,7 @@ def eval(  # noqa: A001 -- the stage is called `lada eval`
     if not checkpoint.is_file():
         raise typer.BadParameter(f"checkpoint not found: {checkpoint}")
     from pipeline import tracking
-    from pipeline.params import git_info, load_params, repo_root
+    from pipeline.params import load_params, repo_root
 
     params = load_params() if (repo_root() / "params.yaml").exists() else {}
     section = dict((params.get("eval") or {}).get(benchmark) or {})
@@ -56,37 +91,23 @@ def eval(  # noqa: A001 -- the stage is called `lada eval`
     n_workers = workers if workers is not None else int(section.get("workers") or os.cpu_count() or 1)
     metrics_path = metrics or Path("reports/metrics") / f"eval_{benchmark}@{variant}.json"
     stage = f"eval_{benchmark}"
+    # task ids: one list for every suite, or {suite: [ids]}; None = every task
+    task_ids = [int(t) for t in tasks.split(",")] if tasks else section.get("tasks")
+    if task_ids is not None and not isinstance(task_ids, dict):
+        task_ids = {s: list(task_ids) for s in chosen}
     with tracking.stage_run(stage, variant, params, keys=[k for k in ("profile", "eval") if k in params]) as run:
-        # Imported after the store check: the stage fails before any simulator is built.
-        from lada.policy import load_policy
         from lada.sim.base import get_suite
-        from lada.sim.rollout import evaluate
 
-        tasks = [t for s in chosen for t in get_suite(s)]
-        inits = list(range(int(n_trials))) if n_trials else None
-        out.mkdir(parents=True, exist_ok=True)
-        video_dir = out / "videos" if int(section.get("videos_per_task") or 0) > 0 else None
-        done = [0]
-
-        def progress(rec: dict[str, Any]) -> None:
-            done[0] += 1
-            run.log_fn({"episodes_done": done[0], "success": float(rec["success"])}, done[0])
-
-        summary = evaluate(functools.partial(load_policy, str(checkpoint)), tasks,
-                           protocol=section.get("protocol") or None, workers=n_workers,
-                           out_parquet=out / "episodes.parquet", inits=inits, video_dir=video_dir,
-                           videos_per_task=int(section.get("videos_per_task") or 0), progress=progress)
-        g = git_info()
+        chosen_tasks = [t for s in chosen for t in get_suite(s)
+                        if task_ids is None or t.task_id in task_ids.get(s, [])]
+        summary = run_evaluation(checkpoint, chosen_tasks, section, out, run, n_trials, n_workers)
         result = {"benchmark": benchmark, "variant": variant, "checkpoint": str(checkpoint),
-                  "profile": str(params.get("profile") or "unknown profile"), "commit": g.commit,
-                  "dirty": g.dirty, "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-                  "suites": chosen, "trials_per_task": n_trials, **summary}
+                  **provenance(params), "suites": chosen, "tasks": task_ids,
+                  "trials_per_task": n_trials, **summary}
         tmp = out / ".summary.json.tmp"
         tmp.write_text(json.dumps(result, indent=2, sort_keys=True, default=str) + "\n")
         os.replace(tmp, out / "summary.json")
         run.log_metrics_json(metrics_path, result)
-        if video_dir is not None and video_dir.exists():
-            run.log_artifact(video_dir, "videos")
     typer.echo(f"{stage}@{variant}: overall {result['overall']['success_rate']:.3f} "
                f"over {result['overall']['episodes']} episodes -> {metrics_path}")
 

@@ -1,0 +1,260 @@
+# The study as a DAG. Every stage is `lada <stage>` (pipeline/stages/), a pure function of its
+# params and deps writing the outs declared here. `dvc repro` (or `lada repro`, which groups the
+# stage runs under one MLflow parent run) regenerates every table and figure in reports/.
+stages:
+  demos:                                   # scripted-expert demonstrations, recorded then rendered
+    foreach: ${demos.corpora}
+    do:
+      cmd: >-
+        lada demos --suite ${key} --tasks ${item.tasks} --per-task ${item.per_task}
+        --workers ${demos.workers} --image-size ${demos.image_size} --frame-stride ${demos.frame_stride}
+        --image-encoding ${demos.image_encoding} --out data/demos/${key}
+      deps:
+        - lada/sim
+        - lada/data/rlds.py
+      params:
+        - demos.workers
+        - demos.image_size
+        - demos.frame_stride
+        - demos.image_encoding
+        - demos.corpora.${key}
+      outs:
+        - data/demos/${key}:
+            persist: true                  # resumable: a killed run keeps its finished episodes
+      metrics:
+        - reports/metrics/demos@${key}.json:
+            cache: false
+
+  ingest:                                  # RLDS -> FRAMES_SCHEMA Parquet, manifest, quarantine, stats
+    foreach: ${demos.corpora}
+    do:
+      cmd: >-
+        lada ingest --source data/demos/${key}/${key}/1.0.0 --dataset ${item.entry} --name ${key}
+        --out data/frames/${key}
+      deps:
+        - data/demos/${key}
+        - lada/data
+      params:
+        - ingest
+      outs:
+        - data/frames/${key}
+
+  label:                                   # Π: primitive ids + descriptions, vocabulary, histograms
+    cmd: >-
+      lada label --out data/labelled
+      --frames data/frames/libero_spatial --frames data/frames/libero_object --frames data/frames/libero_goal
+      --frames data/frames/libero_10 --frames data/frames/libero_90
+      --frames data/frames/Coffee_D0 --frames data/frames/Coffee_D1 --frames data/frames/Stack_D0
+      --frames data/frames/Stack_D1 --frames data/frames/StackThree_D0 --frames data/frames/StackThree_D1
+      --frames data/frames/Threading_D0 --frames data/frames/ThreePieceAssembly_D0
+      --frames data/frames/ThreePieceAssembly_D1
+    deps:
+      - data/frames
+      - lada/primitives.py
+      - lada/data/label.py
+    params:
+      - primitives
+    outs:
+      - data/labelled
+
+  pretrain:                                # the LaDA objective and its ablations, CLIP-RT*
+    foreach: ${variants}
+    do:
+      cmd: lada pretrain --variant ${item}
+      deps:
+        - data/labelled
+        - lada/train
+        - lada/model.py
+        - lada/losses.py
+        - lada/soft_labels.py
+        - lada/baselines/clip_rt.py
+      params:
+        - model
+        - primitives
+        - pretrain
+      outs:
+        - models/pretrain/${item}
+      metrics:
+        - reports/metrics/pretrain@${item}.json:
+            cache: false
+      plots:
+        - reports/curves/pretrain@${item}.csv:
+            cache: false
+            x: step
+
+  finetune:                                # MLP action head, L1 on action chunks (CLIP-RT*: its own)
+    matrix:
+      variant: ${variants}
+      benchmark: ${benchmarks}
+    cmd: lada finetune --variant ${item.variant} --benchmark ${item.benchmark}
+    deps:
+      - models/pretrain/${item.variant}
+      - data/labelled
+      - lada/train
+      - lada/model.py
+    params:
+      - model
+      - primitives
+      - finetune.heldout_fraction
+      - finetune.batch_size
+      - finetune.steps
+      - finetune.eval_every
+      - finetune.eval_batches
+      - finetune.optim
+      - finetune.benchmarks.${item.benchmark}
+    outs:
+      - models/finetune/${item.variant}-${item.benchmark}
+    metrics:
+      - reports/metrics/finetune@${item.variant}-${item.benchmark}.json:
+          cache: false
+    plots:
+      - reports/curves/finetune@${item.variant}-${item.benchmark}.csv:
+          cache: false
+          x: step
+
+  finetune_study:                          # fine-tunes of the generalization and multi-task studies
+    matrix:
+      variant: ${study_variants}
+      benchmark: [goal_r0, goal_r20, goal_r50, goal_r100, single_Stack, single_StackThree, single_Threading]
+    cmd: lada finetune --variant ${item.variant} --benchmark ${item.benchmark}
+    deps:
+      - models/pretrain/${item.variant}
+      - data/labelled
+      - lada/train
+      - lada/model.py
+    params:
+      - model
+      - primitives
+      - finetune.heldout_fraction
+      - finetune.batch_size
+      - finetune.steps
+      - finetune.optim
+      - finetune.benchmarks.${item.benchmark}
+    outs:
+      - models/finetune/${item.variant}-${item.benchmark}
+    metrics:
+      - reports/metrics/finetune@${item.variant}-${item.benchmark}.json:
+          cache: false
+    plots:
+      - reports/curves/finetune@${item.variant}-${item.benchmark}.csv:
+          cache: false
+          x: step
+
+  eval_libero:                             # Table 1 and Table 3 rows
+    foreach: ${variants}
+    do:
+      cmd: >-
+        lada eval --benchmark libero --variant ${item} --checkpoint models/finetune/${item}-libero/model.pt
+        --out data/eval/libero/${item}
+      deps:
+        - models/finetune/${item}-libero
+        - lada/sim
+        - lada/policy.py
+      params:
+        - profile
+        - eval.libero
+      outs:
+        - data/eval/libero/${item}
+      metrics:
+        - reports/metrics/eval_libero@${item}.json:
+            cache: false
+
+  eval_mimicgen:                           # Table 2 rows
+    foreach: ${variants}
+    do:
+      cmd: >-
+        lada eval --benchmark mimicgen --variant ${item} --checkpoint models/finetune/${item}-mimicgen/model.pt
+        --out data/eval/mimicgen/${item}
+      deps:
+        - models/finetune/${item}-mimicgen
+        - lada/sim
+        - lada/policy.py
+      params:
+        - profile
+        - eval.mimicgen
+      outs:
+        - data/eval/mimicgen/${item}
+      metrics:
+        - reports/metrics/eval_mimicgen@${item}.json:
+            cache: false
+
+  eval_generalization:                     # the generalization figure (LIBERO-Goal)
+    foreach: ${study_variants}
+    do:
+      cmd: lada eval_generalization --variant ${item} --out data/eval/generalization
+      deps:
+        - models/finetune/${item}-goal_r0
+        - models/finetune/${item}-goal_r20
+        - models/finetune/${item}-goal_r50
+        - models/finetune/${item}-goal_r100
+        - lada/sim
+        - lada/policy.py
+      params:
+        - profile
+        - generalization
+        - eval.libero.workers
+      outs:
+        - data/eval/generalization/${item}
+      metrics:
+        - reports/metrics/eval_generalization@${item}.json:
+            cache: false
+
+  mimicgen_multitask:                      # the single- vs multi-task figure (MimicGen)
+    foreach: ${study_variants}
+    do:
+      cmd: lada mimicgen_multitask --variant ${item} --out data/eval/multitask
+      deps:
+        - models/finetune/${item}-single_Stack
+        - models/finetune/${item}-single_StackThree
+        - models/finetune/${item}-single_Threading
+        - reports/metrics/eval_mimicgen@${item}.json
+        - lada/sim
+        - lada/policy.py
+      params:
+        - profile
+        - multitask
+        - eval.mimicgen
+      outs:
+        - data/eval/multitask/${item}
+      metrics:
+        - reports/metrics/mimicgen_multitask@${item}.json:
+            cache: false
+
+  embeddings:                              # the t-SNE figure
+    cmd: >-
+      lada embeddings --checkpoint models/pretrain/lada/model.pt
+      --frames data/labelled/libero_90 --frames data/labelled/Stack_D0 --frames data/labelled/StackThree_D0
+      --frames data/labelled/Threading_D0 --frames data/labelled/Coffee_D0
+    deps:
+      - models/pretrain/lada
+      - data/labelled
+      - lada/embeddings.py
+    params:
+      - pretrain.heldout_fraction
+    outs:
+      - reports/figures/tsne.png:
+          cache: false
+    metrics:
+      - reports/metrics/embeddings.json:
+          cache: false
+
+  tables:                                  # Tables 1-3 (Markdown + LaTeX) and the figures
+    cmd: lada tables --metrics-dir reports/metrics --curves-dir reports/curves --out reports
+    deps:
+      - reports/metrics
+      - reports/curves
+      - lada/report.py
+      - lada/reported.py
+    params:
+      - profile
+    outs:
+      - reports/tables:
+          cache: false
+      - reports/figures/generalization.png:
+          cache: false
+      - reports/figures/mimicgen_multitask.png:
+          cache: false
+      - reports/figures/curves_pretrain.png:
+          cache: false
+      - reports/figures/curves_finetune.png:
+          cache: false

@@ -1,0 +1,156 @@
+# Every knob of the study. This file is the DEFAULT profile: a laptop/CI-sized run on a 2-core CPU
+# with no network (tiny CLIP, scripted-expert demonstrations, few rollouts). Its numbers are
+# small-scale and labelled so. Paper scale: see params/paper.yaml and the README.
+profile: default (small-scale)
+seed: 0
+
+# ---- the method ----------------------------------------------------------------------------------
+primitives:                      # Π (lada.primitives.PrimitiveSpec)
+  translation_scheme: axes6      # axes6 | grid26
+  translation_deadzone: 0.001    # m/step below which: "no translation"
+  translation_edges: [0.003, 0.007, 0.013, 0.027, 0.05]
+  rotation_scheme: axes6
+  rotation_deadzone: 1.0         # deg/step below which: "no rotation"
+  rotation_edges: [3.0, 7.0, 12.0, 20.0, 30.0]
+  grid_ratio: 0.5
+  gripper_threshold: 0.5
+
+model:                           # lada.model.ModelConfig
+  clip_model: lada-tiny          # paper: ViT-L-14
+  pretrained: null               # paper: a local OpenCLIP checkpoint path
+  hidden_dim: 512
+  chunk: 8                       # overridden per benchmark (LIBERO 8, MimicGen 4)
+  freeze: none
+
+# ---- data ------------------------------------------------------------------------------------------
+demos:                           # `lada demos` per corpus: scripted experts, recorded then rendered
+  workers: 2
+  image_size: 128                # paper: 256 (re-rendered from the saved states)
+  frame_stride: 1
+  image_encoding: jpeg
+  corpora:                       # suite -> registry entry for ingest, tasks, demonstrations per task
+    libero_spatial: {entry: libero_sim, tasks: "0,1", per_task: 3}
+    libero_object: {entry: libero_sim, tasks: "0,1", per_task: 3}
+    libero_goal: {entry: libero_sim, tasks: "1,2,5", per_task: 3}
+    libero_10: {entry: libero_sim, tasks: "0,1", per_task: 2}
+    libero_90: {entry: libero_sim, tasks: "0-3", per_task: 2}
+    Coffee_D0: {entry: mimicgen_sim, tasks: "0", per_task: 2}
+    Coffee_D1: {entry: mimicgen_sim, tasks: "0", per_task: 2}
+    Stack_D0: {entry: mimicgen_sim, tasks: "0", per_task: 3}
+    Stack_D1: {entry: mimicgen_sim, tasks: "0", per_task: 2}
+    StackThree_D0: {entry: mimicgen_sim, tasks: "0", per_task: 3}
+    StackThree_D1: {entry: mimicgen_sim, tasks: "0", per_task: 2}
+    Threading_D0: {entry: mimicgen_sim, tasks: "0", per_task: 3}
+    ThreePieceAssembly_D0: {entry: mimicgen_sim, tasks: "0", per_task: 2}
+    ThreePieceAssembly_D1: {entry: mimicgen_sim, tasks: "0", per_task: 2}
+
+ingest:                          # `lada ingest` (lada.data.ingest.IngestConfig)
+  image_size: null               # null keeps the source frames' size and bytes
+  jpeg_quality: 95
+  rows_per_group: 512
+  rows_per_part: 65536
+  max_episodes: null
+  zstd_level: 3
+
+# ---- training --------------------------------------------------------------------------------------
+pretrain:                        # lada.train.PretrainConfig; corpus = libero_90 + MimicGen demos
+  sources:
+    libero_90: data/labelled/libero_90
+    Coffee_D0: data/labelled/Coffee_D0
+    Coffee_D1: data/labelled/Coffee_D1
+    Stack_D0: data/labelled/Stack_D0
+    Stack_D1: data/labelled/Stack_D1
+    StackThree_D0: data/labelled/StackThree_D0
+    StackThree_D1: data/labelled/StackThree_D1
+    Threading_D0: data/labelled/Threading_D0
+    ThreePieceAssembly_D0: data/labelled/ThreePieceAssembly_D0
+    ThreePieceAssembly_D1: data/labelled/ThreePieceAssembly_D1
+  heldout_fraction: 0.15
+  batch_size: 32
+  steps: 150
+  temperature: 0.07
+  lam: 1.0
+  eval_every: 75
+  eval_batches: 4
+  checkpoint_every: 50
+  optim: {lr: 0.0003, warmup_steps: 15}
+
+finetune:                        # lada.train.FinetuneConfig, one entry per fine-tuning benchmark
+  heldout_fraction: 0.15
+  batch_size: 32
+  steps: 120
+  eval_every: 60
+  eval_batches: 4
+  checkpoint_every: 60
+  optim: {lr: 0.0003, warmup_steps: 10}
+  benchmarks:
+    libero:                      # multi-task over the four LIBERO suites
+      chunk: 8
+      sources:
+        libero_spatial: data/labelled/libero_spatial
+        libero_object: data/labelled/libero_object
+        libero_goal: data/labelled/libero_goal
+        libero_10: data/labelled/libero_10
+    mimicgen:                    # multi-task over the nine MimicGen variants
+      chunk: 4
+      sources:
+        Coffee_D0: data/labelled/Coffee_D0
+        Coffee_D1: data/labelled/Coffee_D1
+        Stack_D0: data/labelled/Stack_D0
+        Stack_D1: data/labelled/Stack_D1
+        StackThree_D0: data/labelled/StackThree_D0
+        StackThree_D1: data/labelled/StackThree_D1
+        Threading_D0: data/labelled/Threading_D0
+        ThreePieceAssembly_D0: data/labelled/ThreePieceAssembly_D0
+        ThreePieceAssembly_D1: data/labelled/ThreePieceAssembly_D1
+    # generalization study: LIBERO-Goal with the held-out instructions kept at r% of their demos
+    goal_r0:
+      chunk: 8
+      sources: {libero_goal: data/labelled/libero_goal}
+      task_ratio: {"push the plate to the front of the stove": 0.0, "put the wine bottle on top of the cabinet": 0.0}
+    goal_r20:
+      chunk: 8
+      sources: {libero_goal: data/labelled/libero_goal}
+      task_ratio: {"push the plate to the front of the stove": 0.2, "put the wine bottle on top of the cabinet": 0.2}
+    goal_r50:
+      chunk: 8
+      sources: {libero_goal: data/labelled/libero_goal}
+      task_ratio: {"push the plate to the front of the stove": 0.5, "put the wine bottle on top of the cabinet": 0.5}
+    goal_r100:
+      chunk: 8
+      sources: {libero_goal: data/labelled/libero_goal}
+      task_ratio: {"push the plate to the front of the stove": 1.0, "put the wine bottle on top of the cabinet": 1.0}
+    # multi-task study: single-task fine-tunes (the multi-task model is `mimicgen` above)
+    single_Stack: {chunk: 4, sources: {Stack_D0: data/labelled/Stack_D0}}
+    single_StackThree: {chunk: 4, sources: {StackThree_D0: data/labelled/StackThree_D0}}
+    single_Threading: {chunk: 4, sources: {Threading_D0: data/labelled/Threading_D0}}
+
+# ---- evaluation (protocols of DESIGN.md; fewer tasks and trials in this profile) ------------------
+eval:
+  libero:
+    suites: [libero_spatial, libero_object, libero_goal, libero_10]
+    tasks: {libero_spatial: [0, 1], libero_object: [0, 1], libero_goal: [1, 2], libero_10: [0, 1]}  # paper: all 10
+    trials: 2                    # init states per task (paper: 50)
+    workers: 2
+    videos_per_task: 1
+  mimicgen:
+    suites: [Coffee_D0, Coffee_D1, Stack_D0, Stack_D1, StackThree_D0, StackThree_D1, Threading_D0,
+             ThreePieceAssembly_D0, ThreePieceAssembly_D1]
+    trials: 1                    # paper: 50
+    workers: 2
+    videos_per_task: 0
+
+generalization:                  # LIBERO-Goal (paper §4.3); the held-out instruction lists are frozen here
+  suite: libero_goal
+  cross_task: ["push the plate to the front of the stove"]
+  similar_task: ["put the wine bottle on top of the cabinet"]
+  ratios: [0, 20, 50, 100]
+  trials: 2
+
+multitask:                       # MimicGen single- vs multi-task (paper's multi-task figure)
+  tasks: {Stack: Stack_D0, StackThree: StackThree_D0, Threading: Threading_D0}
+
+# ---- the sweep ---------------------------------------------------------------------------------------
+variants: [lada, no_scl, no_aw, clip_rt]
+benchmarks: [libero, mimicgen]
+study_variants: [lada, clip_rt]  # compared in the generalization and multi-task studies

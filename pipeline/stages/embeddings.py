@@ -1,0 +1,59 @@
+"""`lada embeddings`: t-SNE of action embeddings of held-out frames, without LaDA pretraining
+(the same network, untrained, same seed) and with it; writes the figure and silhouette scores."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+
+def embeddings(
+    checkpoint: Path = typer.Option(Path("models/pretrain/lada/model.pt"), help="pretrained LaDA checkpoint"),
+    frames: list[Path] = typer.Option(..., help="labelled frames directories (repeatable)"),
+    out: Path = typer.Option(Path("reports/figures/tsne.png"), help="figure path"),
+    metrics: Path = typer.Option(Path("reports/metrics/embeddings.json"), help="metrics JSON"),
+    limit: int = typer.Option(600, help="held-out frames to embed"),
+    seed: int = typer.Option(0, help="t-SNE and untrained-model seed"),
+    params: Optional[Path] = typer.Option(Path("params.yaml"), help="params file (heldout_fraction)"),
+) -> None:
+    """t-SNE of action embeddings with and without LaDA (paper's t-SNE figure)."""
+    import dataclasses
+
+    import torch
+    import yaml
+
+    from lada.data.frames import PretrainDataset, collate
+    from lada.embeddings import collect, plot_tsne
+    from lada.model import LadaModel
+    from lada.policy import build_model
+
+    p = yaml.safe_load(params.read_text()) if params and params.is_file() else {}
+    heldout = float((p.get("pretrain") or {}).get("heldout_fraction", 0.1))
+    trained, _, _ = build_model(checkpoint, "cpu")
+    torch.manual_seed(seed)
+    untrained = LadaModel(dataclasses.replace(trained.cfg, pretrained=None), trained.spec).eval()
+    sources = {f.name: str(f) for f in frames}
+
+    def batches():
+        ds = PretrainDataset(sources, None, trained.image_size, seed, split="heldout", heldout_fraction=heldout)
+        return torch.utils.data.DataLoader(ds, batch_size=64, collate_fn=collate)
+
+    without = collect(untrained, batches(), limit)
+    with_lada = collect(trained, batches(), limit)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.stem}.tmp{out.suffix}")
+    scores = plot_tsne(without, with_lada, str(tmp), seed)
+    os.replace(tmp, out)
+    result = {"n_frames": int(len(with_lada["A"])), **scores}
+    metrics.parent.mkdir(parents=True, exist_ok=True)
+    tmpm = metrics.with_name(f".{metrics.name}.tmp")
+    tmpm.write_text(json.dumps(result, indent=2, sort_keys=True) + "\n")
+    os.replace(tmpm, metrics)
+    typer.echo(json.dumps(result))
+
+
+COMMANDS = {"embeddings": embeddings}

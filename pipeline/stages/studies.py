@@ -1,0 +1,104 @@
+"""The paper's two transfer studies, as stages over checkpoints that `lada finetune` wrote.
+
+* `lada eval_generalization --variant V` (LIBERO-Goal): the checkpoints fine-tuned with the
+  held-out instructions kept at each training-data ratio (``finetune.benchmarks.goal_r<ratio>``)
+  are rolled out on the cross-task and on the similar-task held-out instructions.
+* `lada mimicgen_multitask --variant V`: single-task checkpoints (``finetune.benchmarks.single_<F>``)
+  on their own task, beside the multi-task checkpoint's per-task results from `eval_mimicgen@V`.
+
+params.yaml sections read: ``generalization`` and ``multitask`` (and ``eval.<benchmark>`` for
+workers and protocol). Output formats are the ones `lada tables` reads.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Optional
+
+import typer
+
+
+def _finish(run: Any, path: Path, result: dict[str, Any]) -> None:
+    run.log_metrics_json(path, result)
+    typer.echo(json.dumps({k: v for k, v in result.items() if k in ("settings", "modes")}, default=str)[:2000])
+
+
+def eval_generalization(
+    variant: str = typer.Option(..., help="variant whose goal_r<ratio> fine-tunes are evaluated"),
+    models: Path = typer.Option(Path("models/finetune"), help="folder of fine-tuned runs"),
+    out: Path = typer.Option(Path("data/eval/generalization"), help="episode records folder"),
+    metrics: Optional[Path] = typer.Option(None, help="default reports/metrics/eval_generalization@<variant>.json"),
+) -> None:
+    """Cross-task and similar-task generalization on LIBERO-Goal at each training-data ratio."""
+    from pipeline import tracking
+    from pipeline.params import load_params
+    from pipeline.stages.evaluate import provenance, run_evaluation
+
+    params = load_params()
+    g = dict(params.get("generalization") or {})
+    section = dict((params.get("eval") or {}).get("libero") or {})
+    settings = {"cross_task": list(g.get("cross_task") or []), "similar_task": list(g.get("similar_task") or [])}
+    if not all(settings.values()):
+        raise typer.BadParameter("params generalization.cross_task and .similar_task must list instructions")
+    with tracking.stage_run("eval_generalization", variant, params, keys=["profile", "generalization"]) as run:
+        from lada.sim.base import get_suite
+
+        suite = get_suite(str(g.get("suite", "libero_goal")))
+        by_instr = {t.instruction: t for t in suite}
+        unknown = [i for v in settings.values() for i in v if i not in by_instr]
+        if unknown:
+            raise typer.BadParameter(f"held-out instructions not in {g.get('suite')}: {unknown}")
+        blocks: dict[str, dict[str, Any]] = {s: {} for s in settings}
+        for ratio in g.get("ratios", [0, 20, 50, 100]):
+            ckpt = models / f"{variant}-goal_r{ratio}" / "model.pt"
+            for setting, instrs in settings.items():
+                summary = run_evaluation(ckpt, [by_instr[i] for i in instrs], section,
+                                         out / variant / f"r{ratio}" / setting, run,
+                                         g.get("trials"), int(section.get("workers") or 1))
+                blocks[setting][str(ratio)] = summary["overall"]
+        result = {"benchmark": "generalization", "variant": variant, **provenance(params),
+                  "instructions": settings, "settings": blocks}
+        _finish(run, metrics or Path("reports/metrics") / f"eval_generalization@{variant}.json", result)
+
+
+def mimicgen_multitask(
+    variant: str = typer.Option(..., help="variant whose single_<family> fine-tunes are evaluated"),
+    multi_metrics: Optional[Path] = typer.Option(None, help="eval_mimicgen metrics of the multi-task model"),
+    models: Path = typer.Option(Path("models/finetune"), help="folder of fine-tuned runs"),
+    out: Path = typer.Option(Path("data/eval/multitask"), help="episode records folder"),
+    metrics: Optional[Path] = typer.Option(None, help="default reports/metrics/mimicgen_multitask@<variant>.json"),
+) -> None:
+    """Single-task vs multi-task training on Stack, StackThree and Threading (MimicGen)."""
+    from pipeline import tracking
+    from pipeline.params import load_params
+    from pipeline.stages.evaluate import provenance, run_evaluation
+
+    params = load_params()
+    m = dict(params.get("multitask") or {})
+    section = dict((params.get("eval") or {}).get("mimicgen") or {})
+    families = dict(m.get("tasks") or {"Stack": "Stack_D0", "StackThree": "StackThree_D0",
+                                        "Threading": "Threading_D0"})
+    multi_path = multi_metrics or Path("reports/metrics") / f"eval_mimicgen@{variant}.json"
+    if not multi_path.is_file():
+        raise typer.BadParameter(f"multi-task results not found: {multi_path} (run eval_mimicgen@{variant})")
+    multi = json.loads(multi_path.read_text())
+    with tracking.stage_run("mimicgen_multitask", variant, params, keys=["profile", "multitask"]) as run:
+        from lada.sim.base import get_suite
+
+        single: dict[str, Any] = {}
+        for family, suite in families.items():
+            ckpt = models / f"{variant}-single_{family}" / "model.pt"
+            summary = run_evaluation(ckpt, get_suite(suite), section, out / variant / family, run,
+                                     section.get("trials"), int(section.get("workers") or 1))
+            single[family] = summary["overall"]
+        missing = [s for s in families.values() if s not in multi.get("per_suite", {})]
+        if missing:
+            raise typer.BadParameter(f"{multi_path} has no results for {missing}")
+        modes = {"single": single, "multi": {f: multi["per_suite"][s] for f, s in families.items()}}
+        result = {"benchmark": "mimicgen_multitask", "variant": variant, **provenance(params),
+                  "tasks": families, "modes": modes}
+        _finish(run, metrics or Path("reports/metrics") / f"mimicgen_multitask@{variant}.json", result)
+
+
+COMMANDS = {"eval_generalization": eval_generalization, "mimicgen_multitask": mimicgen_multitask}
