@@ -26,28 +26,20 @@ stages:
             cache: false
 
   ingest:                                  # RLDS -> FRAMES_SCHEMA Parquet, manifest, quarantine, stats
-    foreach: ${demos.corpora}
+    foreach: ${datasets}
     do:
-      cmd: >-
-        lada ingest --source data/demos/${key}/${key}/1.0.0 --dataset ${item.entry} --name ${key}
-        --out data/frames/${key}
+      cmd: lada ingest --source ${item.source} --dataset ${item.entry} --name ${key} --out data/frames/${key}
       deps:
-        - data/demos/${key}
+        - ${item.source}
         - lada/data
       params:
         - ingest
+        - datasets.${key}
       outs:
         - data/frames/${key}
 
   label:                                   # Π: primitive ids + descriptions, vocabulary, histograms
-    cmd: >-
-      lada label --out data/labelled
-      --frames data/frames/libero_spatial --frames data/frames/libero_object --frames data/frames/libero_goal
-      --frames data/frames/libero_10 --frames data/frames/libero_90
-      --frames data/frames/Coffee_D0 --frames data/frames/Coffee_D1 --frames data/frames/Stack_D0
-      --frames data/frames/Stack_D1 --frames data/frames/StackThree_D0 --frames data/frames/StackThree_D1
-      --frames data/frames/Threading_D0 --frames data/frames/ThreePieceAssembly_D0
-      --frames data/frames/ThreePieceAssembly_D1
+    cmd: lada label --frames-root data/frames --out data/labelled
     deps:
       - data/frames
       - lada/primitives.py

@@ -28,21 +28,37 @@ demos:                           # `lada demos` per corpus: scripted experts, re
   image_size: 128                # paper: 256 (re-rendered from the saved states)
   frame_stride: 1
   image_encoding: jpeg
-  corpora:                       # suite -> registry entry for ingest, tasks, demonstrations per task
-    libero_spatial: {entry: libero_sim, tasks: "0,1", per_task: 3}
-    libero_object: {entry: libero_sim, tasks: "0,1", per_task: 3}
-    libero_goal: {entry: libero_sim, tasks: "1,2,5", per_task: 3}
-    libero_10: {entry: libero_sim, tasks: "0,1", per_task: 2}
-    libero_90: {entry: libero_sim, tasks: "0-3", per_task: 2}
-    Coffee_D0: {entry: mimicgen_sim, tasks: "0", per_task: 2}
-    Coffee_D1: {entry: mimicgen_sim, tasks: "0", per_task: 2}
-    Stack_D0: {entry: mimicgen_sim, tasks: "0", per_task: 3}
-    Stack_D1: {entry: mimicgen_sim, tasks: "0", per_task: 2}
-    StackThree_D0: {entry: mimicgen_sim, tasks: "0", per_task: 3}
-    StackThree_D1: {entry: mimicgen_sim, tasks: "0", per_task: 2}
-    Threading_D0: {entry: mimicgen_sim, tasks: "0", per_task: 3}
-    ThreePieceAssembly_D0: {entry: mimicgen_sim, tasks: "0", per_task: 2}
-    ThreePieceAssembly_D1: {entry: mimicgen_sim, tasks: "0", per_task: 2}
+  corpora:                       # suite -> tasks and demonstration attempts per task
+    libero_spatial: {tasks: "0,1", per_task: 3}
+    libero_object: {tasks: "0,1", per_task: 3}
+    libero_goal: {tasks: "1,2,5", per_task: 3}
+    libero_10: {tasks: "0,1", per_task: 2}
+    libero_90: {tasks: "0-3", per_task: 2}
+    Coffee_D0: {tasks: "0", per_task: 2}
+    Coffee_D1: {tasks: "0", per_task: 2}
+    Stack_D0: {tasks: "0", per_task: 3}
+    Stack_D1: {tasks: "0", per_task: 2}
+    StackThree_D0: {tasks: "0", per_task: 3}
+    StackThree_D1: {tasks: "0", per_task: 2}
+    Threading_D0: {tasks: "0", per_task: 3}
+    ThreePieceAssembly_D0: {tasks: "0", per_task: 2}
+    ThreePieceAssembly_D1: {tasks: "0", per_task: 2}
+
+datasets:                        # `lada ingest` per dataset: a TFDS/RLDS version dir + its registry entry
+  libero_spatial: {source: data/demos/libero_spatial/libero_spatial/1.0.0, entry: libero_sim}
+  libero_object: {source: data/demos/libero_object/libero_object/1.0.0, entry: libero_sim}
+  libero_goal: {source: data/demos/libero_goal/libero_goal/1.0.0, entry: libero_sim}
+  libero_10: {source: data/demos/libero_10/libero_10/1.0.0, entry: libero_sim}
+  libero_90: {source: data/demos/libero_90/libero_90/1.0.0, entry: libero_sim}
+  Coffee_D0: {source: data/demos/Coffee_D0/Coffee_D0/1.0.0, entry: mimicgen_sim}
+  Coffee_D1: {source: data/demos/Coffee_D1/Coffee_D1/1.0.0, entry: mimicgen_sim}
+  Stack_D0: {source: data/demos/Stack_D0/Stack_D0/1.0.0, entry: mimicgen_sim}
+  Stack_D1: {source: data/demos/Stack_D1/Stack_D1/1.0.0, entry: mimicgen_sim}
+  StackThree_D0: {source: data/demos/StackThree_D0/StackThree_D0/1.0.0, entry: mimicgen_sim}
+  StackThree_D1: {source: data/demos/StackThree_D1/StackThree_D1/1.0.0, entry: mimicgen_sim}
+  Threading_D0: {source: data/demos/Threading_D0/Threading_D0/1.0.0, entry: mimicgen_sim}
+  ThreePieceAssembly_D0: {source: data/demos/ThreePieceAssembly_D0/ThreePieceAssembly_D0/1.0.0, entry: mimicgen_sim}
+  ThreePieceAssembly_D1: {source: data/demos/ThreePieceAssembly_D1/ThreePieceAssembly_D1/1.0.0, entry: mimicgen_sim}
 
 ingest:                          # `lada ingest` (lada.data.ingest.IngestConfig)
   image_size: null               # null keeps the source frames' size and bytes

@@ -77,6 +77,16 @@ def decode_resize(data: bytes, size: int) -> torch.Tensor:
         return torch.from_numpy(np.asarray(im).copy())
 
 
+def prev_gripper(action: np.ndarray, step: np.ndarray) -> np.ndarray:
+    """(N, 7) canonical actions, (N,) step index, rows in step order per episode -> (N,) the
+    previous step's gripper command (the current one at an episode's first step)."""
+    prev = np.empty(len(action), dtype=np.float32)
+    prev[1:] = action[:-1, 6]
+    if len(action):
+        prev[0] = action[0, 6]
+    return np.where(step == 0, action[:, 6], prev).astype(np.float32)
+
+
 def collate(batch: list[dict[str, Any]]) -> dict[str, Any]:
     """Stack tensors to (B, ...), keep strings as lists."""
     if not batch:
@@ -226,11 +236,7 @@ class PretrainDataset(_FrameStream):
 
     def _records(self, name: str, table: pa.Table, keep: np.ndarray) -> list[dict]:
         action = np.asarray(table.column("action").combine_chunks().flatten(), dtype=np.float32).reshape(-1, 7)
-        step = table.column("step").to_numpy()
-        prev = np.empty(len(action), dtype=np.float32)
-        prev[1:] = action[:-1, 6]
-        prev[0] = action[0, 6] if len(action) else 0.0
-        prev = np.where(step == 0, action[:, 6], prev)       # rows are in step order per episode
+        prev = prev_gripper(action, table.column("step").to_numpy())
         idx = np.flatnonzero(keep)
         cols = {c: table.column(c).to_numpy(zero_copy_only=False)[idx]
                 for c in ("image", "instruction", "description")}
@@ -345,8 +351,10 @@ class FinetuneDataset(_FrameStream):
         idx = np.flatnonzero(keep)
         images = table.column("image").to_numpy(zero_copy_only=False)
         instr = table.column("instruction").to_numpy(zero_copy_only=False)
+        prev = prev_gripper(action, table.column("step").to_numpy())
         return [{"image": images[k], "instruction": instr[k],
-                 "actions": torch.from_numpy(chunks[k].copy()), "mask": torch.from_numpy(mask[k].copy())}
+                 "actions": torch.from_numpy(chunks[k].copy()), "mask": torch.from_numpy(mask[k].copy()),
+                 "prev_gripper": torch.tensor(prev[k])}
                 for k in idx]
 
     def _stream(self, rng: np.random.Generator, gid: int, total: int) -> Iterator[dict]:

@@ -58,7 +58,8 @@ def ingest(
 
 
 def label(
-    frames: list[Path] = typer.Option(..., help="frames directories written by `lada ingest` (repeatable)"),
+    frames: Optional[list[Path]] = typer.Option(None, help="frames directories written by `lada ingest` (repeatable)"),
+    frames_root: Optional[Path] = typer.Option(None, help="label every frames directory under this folder"),
     out: Path = typer.Option(..., help="parent directory: each input is labelled into <out>/<input name>"),
     no_figure: bool = typer.Option(False, "--no-figure", help="skip the PNG histograms"),
 ) -> None:
@@ -67,6 +68,13 @@ def label(
     from lada.primitives import PrimitiveSpec
     from pipeline import tracking
 
+    frames = list(frames or [])
+    if frames_root is not None:
+        if not frames_root.is_dir():
+            raise typer.BadParameter(f"--frames-root {frames_root} is not a directory")
+        frames += sorted(d for d in frames_root.iterdir() if d.is_dir() and not d.name.startswith("."))
+    if not frames:
+        raise typer.BadParameter("give --frames DIR (repeatable) or --frames-root DIR")
     names = [f.name for f in frames]
     if len(set(names)) != len(names):
         raise typer.BadParameter(f"frames directories must have distinct names, got {names}")

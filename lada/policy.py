@@ -1,0 +1,145 @@
+"""Policies the evaluator calls, each rebuilt from one checkpoint file (``lada.sim.base.Policy``).
+
+``LadaPolicy``: the fine-tuned action head, ``predict(image, instruction) -> (K, 7)`` actions in
+environment units (robosuite OSC_POSE, gripper binarised to ±1) or canonical units.
+``ClipRtPolicy``: the CLIP-RT* baseline: the best of the 50 language motions, decoded to one
+action; it remembers its last gripper command (arm motions keep the gripper), cleared by ``reset``.
+Both apply the evaluation-time centre crop matching the training augmentation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+ACTION_SPACES = ("osc_pose", "canonical")
+
+
+def build_model(path: str | Path, device: str) -> tuple[Any, dict[str, Any], float]:
+    """(LadaModel with the checkpoint's weights, the checkpoint dict, eval crop scale)."""
+    from lada.model import LadaModel, ModelConfig
+    from lada.primitives import PrimitiveSpec
+    from lada.train import checkpoint as C
+    ck = C.load(path, map_location=device)
+    cfg = ck["config"]
+    mcfg = dataclasses.replace(ModelConfig.from_params(dict(cfg["model"], pretrained=None)), freeze="none")
+    model = LadaModel(mcfg, PrimitiveSpec.from_params(ck["primitive_spec"]))
+    model.load_state_dict(ck["model"])
+    model.to(device).eval()
+    aug = cfg.get("augment", {})
+    crop = float(aug.get("crop_scale", 1.0)) if aug.get("enabled", False) else 1.0
+    return model, ck, crop
+
+
+def _image_batch(image: np.ndarray, device: str) -> torch.Tensor:
+    img = np.asarray(image)
+    if img.dtype != np.uint8 or img.ndim != 3 or img.shape[-1] != 3:
+        raise ValueError(f"image must be uint8 (H, W, 3), got {img.dtype} {img.shape}")
+    return torch.from_numpy(np.ascontiguousarray(img))[None].to(device)
+
+
+def _to_space(canonical: np.ndarray, space: str) -> np.ndarray:
+    if space == "canonical":
+        out = canonical.astype(np.float32).copy()
+        out[..., 6] = (out[..., 6] > 0.5).astype(np.float32)
+        return out
+    from lada.actions import canonical_to_osc
+    return canonical_to_osc(canonical)
+
+
+class LadaPolicy:
+    """A fine-tuned LaDA model: (H, W, 3) uint8 image + instruction -> (K, 7) actions."""
+
+    def __init__(self, model: Any, normalizer: Any, crop_scale: float, action_space: str = "osc_pose",
+                 device: str = "cpu") -> None:
+        if action_space not in ACTION_SPACES:
+            raise ValueError(f"action_space must be one of {ACTION_SPACES}, got {action_space!r}")
+        self.model, self.normalizer, self.crop_scale = model, normalizer, crop_scale
+        self.action_space, self.device = action_space, device
+        self.chunk = model.cfg.chunk
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, action_space: str = "osc_pose", device: str = "cpu") -> "LadaPolicy":
+        from lada.train.normalize import ActionNormalizer
+        model, ck, crop = build_model(path, device)
+        if ck["kind"] != "finetune" or ck.get("objective_name") != "l1":
+            raise ValueError(f"{path}: LadaPolicy needs an L1 fine-tuning checkpoint (kind {ck['kind']!r}, "
+                             f"objective {ck.get('objective_name')!r}); CLIP-RT* checkpoints load with ClipRtPolicy")
+        return cls(model, ActionNormalizer(ck["action_stats"], ck["normalization"]), crop, action_space, device)
+
+    @torch.no_grad()
+    def predict(self, image: np.ndarray, instruction: str) -> np.ndarray:
+        """(H, W, 3) uint8, str -> (K, 7) float32 actions in ``action_space`` units."""
+        from lada.train.augment import center_crop
+        x = center_crop(_image_batch(image, self.device), self.crop_scale)
+        m = self.model
+        A = m.action_embedding(m.preprocess(x), m.tokenize([instruction]))
+        y = m.predict_actions(A)[0].float().cpu().numpy()                  # (K, 7) normalised
+        return _to_space(self.normalizer.unnormalize(y), self.action_space)
+
+    def reset(self) -> None:
+        """Nothing to clear: each query depends on its observation only."""
+
+
+class ClipRtPolicy:
+    """The CLIP-RT* baseline: one decoded motion per query, returned as ``(repeat, 7)``."""
+
+    def __init__(self, model: Any, crop_scale: float, action_space: str = "osc_pose", repeat: int = 1,
+                 device: str = "cpu") -> None:
+        if action_space not in ACTION_SPACES or repeat < 1:
+            raise ValueError(f"need action_space in {ACTION_SPACES} and repeat >= 1, got {action_space!r}, {repeat}")
+        from lada.baselines.clip_rt import PHRASES
+        self.model, self.crop_scale, self.action_space, self.repeat, self.device = model, crop_scale, action_space, repeat, device
+        with torch.no_grad():
+            self.class_text = torch.nn.functional.normalize(model.encode_descriptions(list(PHRASES)).float(), dim=-1)
+        self.reset()
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, action_space: str = "osc_pose", repeat: int = 1,
+                        device: str = "cpu") -> "ClipRtPolicy":
+        model, ck, crop = build_model(path, device)
+        trained = ck.get("objective_name") if ck["kind"] == "finetune" else ck.get("variant")
+        if trained != "clip_rt":
+            raise ValueError(f"{path}: ClipRtPolicy needs a CLIP-RT* checkpoint (kind {ck['kind']!r}, objective {trained!r})")
+        return cls(model, crop, action_space, repeat, device)
+
+    def reset(self) -> None:
+        self.gripper = 0.0                          # canonical: episodes start open
+
+    @torch.no_grad()
+    def predict(self, image: np.ndarray, instruction: str) -> np.ndarray:
+        """(H, W, 3) uint8, str -> (repeat, 7) float32 actions in ``action_space`` units."""
+        from lada.baselines.clip_rt import context, decode
+        from lada.train.augment import center_crop
+        m = self.model
+        x = center_crop(_image_batch(image, self.device), self.crop_scale)
+        ctx = context(m.encode_image(m.preprocess(x)), m.encode_text(m.tokenize([instruction]))).float()
+        cls = (torch.nn.functional.normalize(ctx, dim=-1) @ self.class_text.T).argmax(1).cpu().numpy()
+        a = decode(cls, np.array([self.gripper]))                           # (1, 7) canonical
+        self.gripper = float(a[0, 6])
+        return _to_space(np.repeat(a, self.repeat, axis=0), self.action_space)
+
+
+def load_policy(path: str | Path, action_space: str = "osc_pose", device: str = "cpu") -> LadaPolicy | ClipRtPolicy:
+    """The right policy class for a checkpoint (CLIP-RT* or LaDA)."""
+    from lada.train import checkpoint as C
+    ck = C.load(path)
+    trained = ck.get("objective_name") if ck["kind"] == "finetune" else ck.get("variant")
+    if trained == "clip_rt":
+        return ClipRtPolicy.from_checkpoint(path, action_space, device=device)
+    return LadaPolicy.from_checkpoint(path, action_space, device)
+
+
+class PolicyFactory:
+    """Picklable zero-argument factory for ``lada.sim.rollout.evaluate``: each worker process
+    rebuilds the policy from the checkpoint file."""
+
+    def __init__(self, path: str | Path, action_space: str = "osc_pose", device: str = "cpu") -> None:
+        self.path, self.action_space, self.device = str(path), action_space, device
+
+    def __call__(self) -> LadaPolicy | ClipRtPolicy:
+        return load_policy(self.path, self.action_space, self.device)

@@ -1,0 +1,129 @@
+"""Self-describing training checkpoints, written atomically and read with ``weights_only=True``.
+
+A checkpoint is one dict of tensors and plain types:
+
+    format        "lada-checkpoint/1"
+    kind          "pretrain" | "finetune"
+    config        the run's full config (``cfg.to_dict()``)
+    primitive_spec  PrimitiveSpec.to_dict()
+    action_stats  normalisation of the action head (fine-tuning) or None
+    code_version  {"lada": lada.__version__, "git_commit": str | None}
+    step          optimizer steps taken
+    model         state_dict of the LadaModel
+    objective     state_dict of the objective's own parameters (CLIP-RT* logit bias)
+    optimizer, scheduler   their state_dicts
+    rng           torch / numpy / python generator states
+    sampler       the data cursor (see lada.train.data)
+    extra         anything else the loop must restore (adaptive-weight history)
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import subprocess
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+
+from lada.train.config import diff_keys
+
+FORMAT = "lada-checkpoint/1"
+# keys that may change between a run and its resumption without changing the trained weights
+# (num_workers is not one: an iterable dataset's order depends on its worker count)
+RESUME_IGNORED = ("eval_batches", "eval_every")
+
+
+def code_version() -> dict[str, Any]:
+    """lada.__version__ and the git commit of the source tree, when it is a git checkout."""
+    import lada
+    commit = None
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(lada.__file__).resolve().parent,
+                             capture_output=True, text=True, timeout=5)
+        if out.returncode == 0:
+            commit = out.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        commit = None
+    return {"lada": lada.__version__, "git_commit": commit}
+
+
+def rng_state() -> dict[str, Any]:
+    np_state = np.random.get_state()
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": [s for s in torch.cuda.get_rng_state_all()] if torch.cuda.is_available() else [],
+        "numpy": [np_state[0], torch.from_numpy(np.asarray(np_state[1], dtype=np.int64)),
+                  int(np_state[2]), int(np_state[3]), float(np_state[4])],
+        "python": _to_lists(random.getstate()),
+    }
+
+
+def _to_lists(x: Any) -> Any:
+    return [_to_lists(v) for v in x] if isinstance(x, (tuple, list)) else x
+
+
+def _to_tuples(x: Any) -> Any:
+    return tuple(_to_tuples(v) for v in x) if isinstance(x, list) else x
+
+
+def set_rng_state(state: Mapping[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    if state.get("cuda") and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(list(state["cuda"]))
+    name, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((name, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
+    random.setstate(_to_tuples(state["python"]))
+
+
+def save(path: str | Path, payload: Mapping[str, Any]) -> Path:
+    """Write ``payload`` to ``path`` atomically (tmp file in the same folder, then os.replace)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        torch.save(dict(payload, format=FORMAT), tmp)
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def load(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Read one of our checkpoints (``weights_only=True``: tensors and plain types only)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        ck = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # noqa: BLE001 - re-raised with the file named
+        raise ValueError(f"cannot read checkpoint {path}: {e}") from e
+    if not isinstance(ck, dict) or ck.get("format") != FORMAT:
+        raise ValueError(f"{path} is not a LaDA checkpoint (format {ck.get('format') if isinstance(ck, dict) else type(ck)!r}, "
+                         f"expected {FORMAT!r})")
+    for key in ("kind", "config", "model", "step"):
+        if key not in ck:
+            raise ValueError(f"checkpoint {path} lacks the key {key!r}")
+    return ck
+
+
+def check_config(ck: Mapping[str, Any], requested: Mapping[str, Any], path: str | Path, kind: str) -> None:
+    """Refuse to resume from a checkpoint of another kind or another config, naming the keys."""
+    if ck["kind"] != kind:
+        raise ValueError(f"checkpoint {path} is a {ck['kind']} checkpoint, cannot resume {kind} from it")
+    keys = diff_keys(ck["config"], requested, ignore=RESUME_IGNORED)
+    if keys:
+        raise ValueError(f"checkpoint {path} was written with a different config; differing keys: {', '.join(keys)}")
+
+
+def last_path(out_dir: str | Path) -> Path:
+    return Path(out_dir) / "checkpoints" / "last.pt"
+
+
+def periodic_path(out_dir: str | Path, step: int) -> Path:
+    return Path(out_dir) / "checkpoints" / f"step_{step:07d}.pt"

@@ -1,0 +1,179 @@
+"""Fine-tuning (``lada finetune``): the MLP action head on chunks of K actions with L1 (paper §3.4),
+from a pretraining checkpoint or from scratch, or the CLIP-RT* objective for the baseline.
+
+Targets are normalised by :class:`lada.train.normalize.ActionNormalizer` (method and statistics go
+into the checkpoint). Held-out metrics: ``l1`` (mean absolute error of the normalised chunk over
+valid steps) against ``l1_mean_action`` (predicting the normalised training mean action for every
+step). CLIP-RT* predicts one action per query: its L1 is over the chunk's first action only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from lada.train import checkpoint as C
+from lada.train import distributed as D
+from lada.train.augment import augment, center_crop
+from lada.train.config import FinetuneConfig, diff_keys
+from lada.train.data import BatchStream, collate, eval_batches, is_map_style
+from lada.train.loop import Job, LogFn, run, seed_everything
+from lada.train.normalize import ActionNormalizer, compute_stats, merge_stats, read_stats
+from lada.train.objectives import FinetuneObjective, motion_class_targets
+
+# model keys a fine-tuning run may change relative to its pretraining checkpoint
+_FINETUNE_MODEL_KEYS = ("chunk", "freeze", "pretrained")
+
+
+def _collate(items: list[dict[str, Any]], norm: ActionNormalizer, motion: bool) -> dict[str, Any]:
+    batch = collate(items)
+    batch["target"] = norm.normalize(batch["actions"].float())                  # (n, K, 7)
+    if motion:
+        if "prev_gripper" not in batch:
+            raise KeyError("CLIP-RT* fine-tuning needs 'prev_gripper' in the fine-tuning items")
+        batch["motion_class"] = motion_class_targets(batch["actions"][:, 0].numpy(), batch["prev_gripper"].numpy())
+    return batch
+
+
+def _stats_from_data(data: Any, limit: int = 20000) -> dict[str, list[float]]:
+    """Action statistics of (up to ``limit`` items of) a dataset: the fallback for injected data."""
+    if is_map_style(data):
+        items = (data[i] for i in range(min(len(data), limit)))
+    else:
+        items = (it for _, it in zip(range(limit), data))
+    rows = [it["actions"][it["mask"]].numpy() for it in items]
+    return compute_stats(np.concatenate(rows))
+
+
+def load_pretrained(cfg: FinetuneConfig, path: str) -> tuple[Any, dict[str, Any]]:
+    """The pretraining checkpoint's spec and weights; its model config must match ``cfg.model``
+    except for the fine-tuning keys (chunk, freeze)."""
+    from lada.primitives import PrimitiveSpec
+    ck = C.load(path)
+    if ck["kind"] != "pretrain":
+        raise ValueError(f"{path} is a {ck['kind']} checkpoint; fine-tuning starts from a pretrain checkpoint")
+    keys = diff_keys(ck["config"]["model"], cfg.model.to_dict(), ignore=_FINETUNE_MODEL_KEYS)
+    if keys:
+        raise ValueError(f"fine-tuning model config differs from the pretraining checkpoint {path} in: {', '.join(keys)}")
+    return PrimitiveSpec.from_params(ck["primitive_spec"]), ck
+
+
+def _instructions(sources: Mapping[str, str]) -> list[str]:
+    """Every instruction of the frames directories (a uniform task_ratio applies to each)."""
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+    from lada.data.frames import part_files
+    found: set[str] = set()
+    for d in sources.values():
+        for f in part_files(d):
+            found.update(pc.unique(pq.read_table(f, columns=["instruction"]).column("instruction")).to_pylist())
+    return sorted(found)
+
+
+def build_datasets(cfg: FinetuneConfig, image_size: int, info: D.DistInfo) -> tuple[Any, Any]:
+    if not cfg.sources:
+        raise ValueError("fine-tuning needs data: give cfg.sources (name -> frames dir) or train_data")
+    from lada.data.frames import FinetuneDataset
+    ratio = cfg.task_ratio if isinstance(cfg.task_ratio, dict) else (
+        None if cfg.task_ratio == 1 else {i: float(cfg.task_ratio) for i in _instructions(cfg.sources)})
+    common = dict(sources=dict(cfg.sources), image_size=image_size, chunk=cfg.model.chunk, seed=cfg.seed,
+                  heldout_fraction=cfg.heldout_fraction, task_ratio=ratio, rank=info.rank, world_size=info.world_size,
+                  instructions=list(cfg.instructions) if cfg.instructions else None)
+    return FinetuneDataset(split="train", **common), FinetuneDataset(split="heldout", **common)
+
+
+@torch.no_grad()
+def evaluate(objective: FinetuneObjective, data: Any, cfg: FinetuneConfig, norm: ActionNormalizer,
+             batch_size: int) -> dict[str, Any]:
+    was_training = objective.training
+    objective.eval()
+    dev = next(objective.parameters()).device
+    motion = objective.objective == "clip_rt"
+    mean_norm = torch.as_tensor(norm.normalize(np.asarray(norm.stats["mean"], dtype=np.float32)))   # (7,)
+    sums = torch.zeros(4, dtype=torch.float64)      # |err| model, |err| mean action, entries, gripper hits
+    crop = cfg.augment.crop_scale if cfg.augment.enabled else 1.0
+    class_text = objective.model.encode_descriptions(objective.phrases) if motion else None
+    for batch in eval_batches(data, batch_size, cfg.eval_batches, functools.partial(_collate, norm=norm, motion=motion)):
+        A = objective.embed(center_crop(batch["image"], crop).to(dev), batch["instruction"]).float()
+        target, mask = batch["target"], batch["mask"]
+        if motion:
+            from lada.baselines.clip_rt import decode
+            cls = objective.clip_rt.predict(A, class_text).cpu().numpy()
+            pred = torch.as_tensor(norm.normalize(decode(cls, batch["prev_gripper"].numpy())))[:, None]
+            target, mask = target[:, :1], mask[:, :1]
+        else:
+            pred = objective.model.predict_actions(A).float().cpu()
+        m = mask[..., None].expand_as(target).double()
+        sums[0] += ((pred - target).abs() * m).sum()
+        sums[1] += ((mean_norm - target).abs() * m).sum()
+        sums[2] += m.sum()
+        sums[3] += (((pred[..., 6] > 0) == (target[..., 6] > 0)).double() * mask).sum()
+    sums = D.sum_over_ranks(sums)
+    if sums[2] == 0:
+        raise ValueError("held-out fine-tuning dataset is empty: no evaluation possible")
+    objective.train(was_training)
+    return {"l1": float(sums[0] / sums[2]), "l1_mean_action": float(sums[1] / sums[2]),
+            "l1_ratio": float(sums[0] / sums[1].clamp_min(1e-12)),
+            "gripper_accuracy": float(sums[3] * 7 / sums[2]), "entries": int(sums[2]),
+            "chunk_positions": 1 if motion else cfg.model.chunk}
+
+
+def finetune(cfg: FinetuneConfig, out_dir: str | Path, log_fn: LogFn | None = None, resume: bool = False,
+             train_data: Any = None, heldout_data: Any = None, action_stats: Mapping[str, Any] | None = None,
+             device: str | None = None) -> dict[str, Any]:
+    """Run (or resume) fine-tuning; returns ``{"heldout": {"l1", "l1_mean_action", ...}, "train", ...}``.
+    ``action_stats``: normalisation statistics (default: the sources' stats.json, or computed from
+    ``train_data``)."""
+    from lada.model import LadaModel
+    info = D.init(device)
+    seed_everything(cfg.seed, cfg.deterministic)
+    pre = None
+    spec = cfg.spec()
+    if cfg.pretrained:
+        spec, pre = load_pretrained(cfg, cfg.pretrained)
+    # weights come from the checkpoint, so OpenCLIP's own pretrained weights are not loaded twice
+    model = LadaModel(dataclasses.replace(cfg.model, pretrained=None) if pre else cfg.model, spec)
+    if pre is not None:
+        own = {k: v for k, v in pre["model"].items() if not k.startswith("action_head.")}
+        missing, unexpected = model.load_state_dict(own, strict=False)
+        missing = [k for k in missing if not k.startswith("action_head.")]
+        if missing or unexpected:
+            raise ValueError(f"{cfg.pretrained}: weights do not fit the model (missing {missing[:5]}, unexpected {unexpected[:5]})")
+    objective = FinetuneObjective(model, cfg.objective).to(info.device)
+    if pre is not None and cfg.objective == "clip_rt" and pre.get("variant") == "clip_rt":
+        objective.clip_rt.load_state_dict({k[len("clip_rt."):]: v for k, v in pre["objective"].items()
+                                           if k.startswith("clip_rt.")})
+    if train_data is None:
+        train_data, heldout_data = build_datasets(cfg, model.image_size, info)
+    if heldout_data is None:
+        raise ValueError("finetune: heldout_data is required when train_data is given")
+    if action_stats is None:
+        action_stats = (merge_stats(read_stats(p) for p in cfg.sources.values()) if cfg.sources
+                        else _stats_from_data(train_data))
+    norm = ActionNormalizer(action_stats, cfg.normalization)
+    motion = cfg.objective == "clip_rt"
+    coll = functools.partial(_collate, norm=norm, motion=motion)
+    stream = BatchStream(train_data, cfg.batch_size, info.rank, info.world_size, cfg.seed, cfg.num_workers, coll)
+    term = "L_CL" if motion else "L1"
+
+    def forward(m: nn.Module, batch: dict, images: torch.Tensor) -> dict[str, torch.Tensor]:
+        return m(images, batch)
+
+    def weigh(v: dict[str, float]) -> tuple[dict[str, float], dict[str, float]]:
+        return {term: 1.0}, {}
+
+    local = cfg.batch_size // info.world_size
+    payload = {"primitive_spec": spec.to_dict(), "action_stats": norm.stats, "normalization": norm.method,
+               "objective_name": cfg.objective,
+               "pretrained_from": {"path": str(cfg.pretrained), "step": int(pre["step"]),
+                                   "variant": pre.get("variant")} if pre is not None else None}
+    job = Job(kind="finetune", cfg=cfg, module=objective, stream=stream, forward=forward, weigh=weigh,
+              evaluate=lambda m: evaluate(m, heldout_data, cfg, norm, local), payload=payload,
+              augment=lambda x, g, rows: augment(x, cfg.augment, g, rows))
+    return run(job, out_dir, info, log_fn, resume)

@@ -1,0 +1,150 @@
+"""Per-variant loss assembly, as ``nn.Module``s so that DDP wraps model and loss parameters at once.
+
+Pretraining variants (``PretrainConfig.variant``):
+
+* ``lada``    L_total = w_CL·(L_a + λ·L_m) + w_IL·L_IL, soft targets S, adaptive MA weights
+* ``no_scl``  the same with hard targets (1 only where all three primitives match)
+* ``no_aw``   soft targets, fixed weights ``fixed_weights`` (0.5 / 0.5)
+* ``clip_rt`` the CLIP-RT* objective (sigmoid BCE of the context against the 50 motion phrases)
+
+``forward`` returns the unweighted terms; the weights depend on moving averages over the global
+batch, which :class:`LossWeighting` keeps outside autograd. Contrastive terms are computed over
+the global batch: embeddings are all-gathered with gradients and every rank evaluates the same
+(N, N) loss, which with DDP's gradient averaging reproduces the single-process gradient exactly.
+Parameters a variant never uses are frozen (DDP requires every trainable parameter to get a
+gradient, and the "gradients reach every trainable parameter" test checks it).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from lada.train import distributed as D
+
+PRIMITIVES = ("translation", "rotation", "gripper")
+
+
+def _freeze(module: nn.Module, prefixes: tuple[str, ...]) -> None:
+    for name, p in module.named_parameters():
+        if name.startswith(prefixes):
+            p.requires_grad_(False)
+
+
+class PretrainObjective(nn.Module):
+    """Wraps a LadaModel; ``forward(images uint8 (n,H,W,3), batch) -> dict of scalar terms``."""
+
+    def __init__(self, model: nn.Module, cfg: Any) -> None:
+        super().__init__()
+        self.model, self.variant = model, cfg.variant
+        self.temperature, self.lam = float(cfg.temperature), float(cfg.lam)
+        self.soft_weights = tuple(float(w) for w in cfg.soft_weights)
+        if cfg.variant == "clip_rt":
+            from lada.baselines.clip_rt import PHRASES, ClipRtObjective
+            self.clip_rt = ClipRtObjective()
+            self.phrases = list(PHRASES)
+            # CLIP-RT*'s context is normalize(v) + normalize(l): no FiLM, adapter or heads
+            _freeze(model, ("action_head.", "heads.", "film.", "adapter.", "clip.logit_scale", "clip.logit_bias"))
+        else:
+            _freeze(model, ("action_head.", "clip.logit_scale", "clip.logit_bias"))
+
+    def embed(self, images: torch.Tensor, instructions: list[str]) -> torch.Tensor:
+        """(n, H, W, 3) uint8, n strings -> (n, E): A for the LaDA variants, the CLIP-RT* context."""
+        m = self.model
+        pixels, tokens = m.preprocess(images), m.tokenize(instructions)
+        if self.variant == "clip_rt":
+            from lada.baselines.clip_rt import context
+            return context(m.encode_image(pixels), m.encode_text(tokens))
+        return m.action_embedding(pixels, tokens)
+
+    def forward(self, images: torch.Tensor, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
+        from lada.losses import dual_path_contrastive, imitation_loss
+        from lada.soft_labels import hard_label_matrix, soft_label_matrix
+        dev = images.device
+        A = self.embed(images, batch["instruction"])
+        if self.variant == "clip_rt":
+            class_text = self.model.encode_descriptions(self.phrases)           # (50, E)
+            return {"L_CL": self.clip_rt(A, class_text, batch["motion_class"].to(dev))}
+        ids = {n: batch[n].to(dev).long() for n in PRIMITIVES}
+        g_ids = [D.gather_nograd(ids[n]) for n in PRIMITIVES]                   # (N,) each
+        S = (hard_label_matrix(*g_ids) if self.variant == "no_scl"
+             else soft_label_matrix(*g_ids, weights=self.soft_weights))          # (N, N)
+        P = self.model.encode_descriptions(batch["description"])               # (n, E)
+        A_all, P_all = D.gather_with_grad(A), D.gather_with_grad(P)             # (N, E)
+        terms = dual_path_contrastive(A_all, P_all, S, self.temperature, self.lam)
+        terms["L_IL"] = imitation_loss(self.model.primitive_logits(A), ids)
+        return terms
+
+
+class LossWeighting:
+    """(w_IL, w_CL) per step: AdaptiveWeights over the global-batch loss values, or fixed."""
+
+    def __init__(self, cfg: Any) -> None:
+        from lada.losses import AdaptiveWeights
+        self.variant = cfg.variant
+        self.fixed = tuple(float(w) for w in cfg.fixed_weights)
+        self.aw = AdaptiveWeights(cfg.aw_window)
+
+    def __call__(self, l_il: float, l_cl: float) -> tuple[float, float]:
+        if self.variant == "clip_rt":
+            return 0.0, 1.0
+        if self.variant == "no_aw":
+            return self.fixed
+        return self.aw.update(l_il, l_cl)
+
+    def state_dict(self) -> dict[str, Any]:
+        return self.aw.state_dict()
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.aw.load_state_dict(state)
+
+
+class FinetuneObjective(nn.Module):
+    """L1 on normalised action chunks, masked, averaged over the global number of valid entries;
+    or the CLIP-RT* objective on the chunk's first action (the baseline's fine-tuning)."""
+
+    def __init__(self, model: nn.Module, objective: str) -> None:
+        super().__init__()
+        self.model, self.objective = model, objective
+        if objective == "clip_rt":
+            from lada.baselines.clip_rt import PHRASES, ClipRtObjective
+            self.clip_rt = ClipRtObjective()
+            self.phrases = list(PHRASES)
+            _freeze(model, ("action_head.", "heads.", "film.", "adapter.", "clip.logit_scale", "clip.logit_bias"))
+        else:
+            _freeze(model, ("heads.", "clip.logit_scale", "clip.logit_bias"))
+
+    def embed(self, images: torch.Tensor, instructions: list[str]) -> torch.Tensor:
+        m = self.model
+        pixels, tokens = m.preprocess(images), m.tokenize(instructions)
+        if self.objective == "clip_rt":
+            from lada.baselines.clip_rt import context
+            return context(m.encode_image(pixels), m.encode_text(tokens))
+        return m.action_embedding(pixels, tokens)
+
+    def forward(self, images: torch.Tensor, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
+        dev = images.device
+        A = self.embed(images, batch["instruction"])
+        if self.objective == "clip_rt":
+            class_text = self.model.encode_descriptions(self.phrases)
+            return {"L_CL": self.clip_rt(A, class_text, batch["motion_class"].to(dev))}
+        pred = self.model.predict_actions(A).float()                            # (n, K, 7)
+        target = batch["target"].to(dev)                                       # (n, K, 7)
+        mask = batch["mask"].to(dev).to(pred.dtype)[..., None].expand_as(pred)  # (n, K, 7)
+        # sum / (global count / W): DDP's mean over ranks then equals the global masked mean
+        count = D.sum_over_ranks(mask.sum()) / max(1, _world())
+        return {"L1": ((pred - target).abs() * mask).sum() / count.clamp_min(1.0)}
+
+
+def _world() -> int:
+    import torch.distributed as dist
+    return dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
+
+
+def motion_class_targets(actions: np.ndarray, prev_gripper: np.ndarray) -> torch.Tensor:
+    """(n, 7) canonical actions, (n,) previous gripper -> (n,) CLIP-RT* class ids."""
+    from lada.baselines.clip_rt import motion_classes
+    return torch.from_numpy(motion_classes(actions, prev_gripper))

@@ -1,0 +1,146 @@
+"""Contrastive pretraining (``lada pretrain``): the LaDA objective and its ablations, or CLIP-RT*.
+
+Held-out evaluation: per-head primitive accuracy against the majority-class rate of the held-out
+labels (the best constant predictor), and action–primitive retrieval (top-1 of the sample's own
+description among the batch's distinct descriptions) against always guessing the batch's most
+frequent description. CLIP-RT* has no primitive heads: its primitive accuracy is that of the
+primitives of its decoded class action (and its class accuracy is reported too).
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from lada.train import distributed as D
+from lada.train.augment import augment, center_crop
+from lada.train.config import PretrainConfig
+from lada.train.data import BatchStream, collate, eval_batches
+from lada.train.loop import Job, LogFn, run, seed_everything
+from lada.train.objectives import PRIMITIVES, LossWeighting, PretrainObjective, motion_class_targets
+
+
+def _collate(items: list[dict[str, Any]], motion: bool) -> dict[str, Any]:
+    batch = collate(items)
+    if motion:   # CLIP-RT* class of each sample (needs the previous gripper state)
+        batch["motion_class"] = motion_class_targets(batch["action"].numpy(), batch["prev_gripper"].numpy())
+    return batch
+
+
+def build_datasets(cfg: PretrainConfig, image_size: int, info: D.DistInfo) -> tuple[Any, Any]:
+    """Train / held-out PretrainDatasets over ``cfg.sources`` (labelled frames directories)."""
+    if not cfg.sources:
+        raise ValueError("pretraining needs data: give cfg.sources (name -> labelled frames dir) or train_data")
+    from lada.data.frames import PretrainDataset
+    common = dict(sources=dict(cfg.sources), weights=dict(cfg.source_weights) or None, image_size=image_size,
+                  seed=cfg.seed, shuffle_buffer=cfg.shuffle_buffer, heldout_fraction=cfg.heldout_fraction,
+                  rank=info.rank, world_size=info.world_size)
+    return PretrainDataset(split="train", **common), PretrainDataset(split="heldout", **common)
+
+
+@torch.no_grad()
+def evaluate(objective: PretrainObjective, data: Any, cfg: PretrainConfig, batch_size: int) -> dict[str, Any]:
+    """Held-out metrics (see the module docstring); counts are summed over ranks."""
+    model, spec = objective.model, objective.model.spec
+    was_training = objective.training
+    objective.eval()
+    dev = next(objective.parameters()).device
+    sizes = spec.sizes()
+    correct = {n: torch.zeros((), dtype=torch.float64) for n in PRIMITIVES}
+    hist = {n: torch.zeros(sizes[n], dtype=torch.float64) for n in PRIMITIVES}
+    counts = torch.zeros(5, dtype=torch.float64)       # samples, retrieval hits, retrieval majority, class hits, ·
+    class_hist = torch.zeros(50, dtype=torch.float64)
+    crop = cfg.augment.crop_scale if cfg.augment.enabled else 1.0
+    class_text = None
+    if objective.variant == "clip_rt":
+        class_text = model.encode_descriptions(objective.phrases)
+    for batch in eval_batches(data, batch_size, cfg.eval_batches,
+                              functools.partial(_collate, motion=objective.variant == "clip_rt")):
+        A = objective.embed(center_crop(batch["image"], crop).to(dev), batch["instruction"]).float()
+        y = {n: batch[n].long() for n in PRIMITIVES}
+        if class_text is None:
+            pred = {n: v.argmax(1).cpu() for n, v in model.primitive_logits(A).items()}
+        else:
+            from lada.baselines.clip_rt import decode
+            from lada.primitives import decompose
+            cls = objective.clip_rt.predict(A, class_text).cpu()
+            p = decompose(decode(cls.numpy(), batch["prev_gripper"].numpy()), spec)
+            pred = {n: torch.from_numpy(np.asarray(getattr(p, n), dtype=np.int64)) for n in PRIMITIVES}
+            counts[3] += (cls == batch["motion_class"]).sum()
+            class_hist += torch.bincount(batch["motion_class"], minlength=50).double()
+        for n in PRIMITIVES:
+            correct[n] += (pred[n] == y[n]).sum()
+            hist[n] += torch.bincount(y[n], minlength=sizes[n]).double()
+        uniq: dict[str, int] = {}
+        own = torch.tensor([uniq.setdefault(d, len(uniq)) for d in batch["description"]])
+        P = model.encode_text(model.tokenize(list(uniq))).float()
+        sims = nn.functional.normalize(A, dim=-1) @ nn.functional.normalize(P, dim=-1).T
+        counts[0] += len(own)
+        counts[1] += (sims.argmax(1).cpu() == own).sum()
+        counts[2] += torch.bincount(own).max()
+    flat = torch.cat([counts, class_hist] + [torch.stack([correct[n]]) for n in PRIMITIVES] + [hist[n] for n in PRIMITIVES])
+    flat = D.sum_over_ranks(flat)
+    counts, class_hist = flat[:5], flat[5:55]
+    off = 55
+    for n in PRIMITIVES:
+        correct[n] = flat[off]
+        off += 1
+    for n in PRIMITIVES:
+        hist[n] = flat[off:off + sizes[n]]
+        off += sizes[n]
+    total = float(counts[0])
+    if total == 0:
+        raise ValueError("held-out dataset is empty: no evaluation possible")
+    out: dict[str, Any] = {
+        "samples": int(total),
+        "primitive_accuracy": {n: float(correct[n]) / total for n in PRIMITIVES},
+        "majority_accuracy": {n: float(hist[n].max()) / total for n in PRIMITIVES},
+        "retrieval_accuracy": float(counts[1]) / total,
+        "retrieval_majority": float(counts[2]) / total,
+    }
+    if class_text is not None:
+        out["class_accuracy"] = float(counts[3]) / total
+        out["class_majority"] = float(class_hist.max()) / total
+    objective.train(was_training)
+    return out
+
+
+def pretrain(cfg: PretrainConfig, out_dir: str | Path, log_fn: LogFn | None = None, resume: bool = False,
+             train_data: Any = None, heldout_data: Any = None, device: str | None = None) -> dict[str, Any]:
+    """Run (or resume) pretraining; checkpoints under ``<out_dir>/checkpoints/``, the final weights
+    in ``<out_dir>/model.pt``. Returns ``{"heldout": {...}, "train": {...}, "steps", "samples_per_s"}``.
+    ``train_data``/``heldout_data``: datasets of pretraining items (default: built from cfg.sources)."""
+    from lada.model import LadaModel
+    info = D.init(device)
+    seed_everything(cfg.seed, cfg.deterministic)
+    spec = cfg.spec()
+    model = LadaModel(cfg.model, spec)
+    objective = PretrainObjective(model, cfg).to(info.device)
+    if train_data is None:
+        train_data, heldout_data = build_datasets(cfg, model.image_size, info)
+    if heldout_data is None:
+        raise ValueError("pretrain: heldout_data is required when train_data is given")
+    motion = cfg.variant == "clip_rt"
+    stream = BatchStream(train_data, cfg.batch_size, info.rank, info.world_size, cfg.seed, cfg.num_workers,
+                         functools.partial(_collate, motion=motion))
+    weighting = LossWeighting(cfg)
+
+    def forward(m: nn.Module, batch: dict, images: torch.Tensor) -> dict[str, torch.Tensor]:
+        return m(images, batch)
+
+    def weigh(v: dict[str, float]) -> tuple[dict[str, float], dict[str, float]]:
+        w_il, w_cl = weighting(v.get("L_IL", 0.0), v["L_CL"])
+        weights = {"L_CL": w_cl} if motion else {"L_CL": w_cl, "L_IL": w_il}
+        return weights, {"w_IL": w_il, "w_CL": w_cl}
+
+    local = cfg.batch_size // info.world_size
+    job = Job(kind="pretrain", cfg=cfg, module=objective, stream=stream, forward=forward, weigh=weigh,
+              evaluate=lambda m: evaluate(m, heldout_data, cfg, local),
+              payload={"primitive_spec": spec.to_dict(), "action_stats": None, "variant": cfg.variant},
+              augment=lambda x, g, rows: augment(x, cfg.augment, g, rows), extra=weighting)
+    return run(job, out_dir, info, log_fn, resume)

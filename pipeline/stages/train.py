@@ -1,0 +1,109 @@
+"""`lada pretrain` and `lada finetune`: read params.yaml, build the typed config, call lada.train,
+write the metrics JSON (rank 0 only under torchrun). Orchestration only.
+
+params.yaml sections read: ``model``, ``primitives``, ``pretrain`` (with optional per-variant
+overrides under ``pretrain.variants.<variant>``) and ``finetune`` (with per-benchmark
+``finetune.benchmarks.<benchmark>``: ``sources``, ``chunk`` and any overrides).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from pathlib import Path
+from typing import Any, Iterator, Optional
+
+import typer
+
+
+def _read(params: Path) -> dict[str, Any]:
+    from pipeline.params import load_params
+    if not params.is_file():
+        raise typer.BadParameter(f"params file not found: {params}")
+    return load_params(params)        # + the optional overlay and $LADA_SEED
+
+
+def _printer(every: int, track: Any = None):
+    """Print every N steps (and every held-out evaluation); send every step to MLflow."""
+    def log(metrics: dict[str, float], step: int) -> None:
+        if track is not None:
+            track(metrics, step)
+        if step % every == 0 or any(k.startswith("heldout.") for k in metrics):
+            shown = {k: round(v, 4) for k, v in metrics.items()}
+            typer.echo(f"step {step}: {shown}")
+    return log
+
+
+@contextlib.contextmanager
+def _tracked(stage: str, item: str, params: dict[str, Any], keys: list[str]) -> Iterator[Any]:
+    """One MLflow run per stage execution, on rank 0 only (other ranks compute, they do not log)."""
+    if not _main_rank():
+        yield None
+        return
+    from pipeline import tracking
+    with tracking.stage_run(stage, item, params, keys=[k for k in keys if k in params],
+                            curve_path=Path("reports/curves") / f"{stage}@{item}.csv") as run:
+        yield run
+
+
+def _main_rank() -> bool:
+    return int(os.environ.get("RANK", "0")) == 0
+
+
+def pretrain(
+    variant: str = typer.Option("lada", help="lada | no_scl | no_aw | clip_rt"),
+    params: Path = typer.Option(Path("params.yaml"), help="params file"),
+    out: Optional[Path] = typer.Option(None, help="run folder (default models/pretrain/<variant>)"),
+    metrics: Optional[Path] = typer.Option(None, help="metrics JSON (default reports/metrics/pretrain@<variant>.json)"),
+    resume: bool = typer.Option(False, "--resume", help="continue from <out>/checkpoints/last.pt"),
+    log_every: int = typer.Option(10, help="print every N steps"),
+) -> None:
+    """Contrastive pretraining of one variant."""
+    from lada.train import PretrainConfig
+    from lada.train import pretrain as run
+    p = _read(params)
+    section = dict(p.get("pretrain") or {})
+    overrides = (section.pop("variants", None) or {}).get(variant, {})
+    cfg = PretrainConfig.from_dict({**section, **overrides, "variant": variant,
+                                    "model": p.get("model") or {}, "primitives": p.get("primitives") or {}})
+    out = out or Path("models/pretrain") / variant
+    with _tracked("pretrain", variant, p, ["model", "primitives", "pretrain"]) as tr:
+        result = run(cfg, out, log_fn=_printer(log_every, tr and tr.log_fn), resume=resume)
+        if tr is not None:
+            tr.log_metrics_json(metrics or Path("reports/metrics") / f"pretrain@{variant}.json", result)
+
+
+def finetune(
+    variant: str = typer.Option("lada", help="lada | no_scl | no_aw | clip_rt | scratch (no pretraining)"),
+    benchmark: str = typer.Option(..., help="a key of params finetune.benchmarks"),
+    params: Path = typer.Option(Path("params.yaml"), help="params file"),
+    pretrained: Optional[Path] = typer.Option(None, help="checkpoint (default models/pretrain/<variant>/model.pt)"),
+    out: Optional[Path] = typer.Option(None, help="run folder (default models/finetune/<variant>-<benchmark>)"),
+    metrics: Optional[Path] = typer.Option(None, help="metrics JSON (default reports/metrics/finetune@<variant>-<benchmark>.json)"),
+    resume: bool = typer.Option(False, "--resume", help="continue from <out>/checkpoints/last.pt"),
+    log_every: int = typer.Option(10, help="print every N steps"),
+) -> None:
+    """Fine-tune one variant on one benchmark (L1 action chunks; CLIP-RT* for clip_rt)."""
+    from lada.train import FinetuneConfig
+    from lada.train import finetune as run
+    p = _read(params)
+    section = dict(p.get("finetune") or {})
+    benchmarks = section.pop("benchmarks", None) or {}
+    if benchmark not in benchmarks:
+        raise typer.BadParameter(f"benchmark {benchmark!r} not in {params}: finetune.benchmarks has {sorted(benchmarks)}")
+    bench = dict(benchmarks[benchmark])
+    model = dict(p.get("model") or {})
+    if "chunk" in bench:
+        model["chunk"] = bench.pop("chunk")
+    ckpt = None if variant == "scratch" else str(pretrained or Path("models/pretrain") / variant / "model.pt")
+    cfg = FinetuneConfig.from_dict({**section, **bench, "model": model, "primitives": p.get("primitives") or {},
+                                    "pretrained": ckpt, "objective": "clip_rt" if variant == "clip_rt" else "l1"})
+    name = f"{variant}-{benchmark}"
+    with _tracked("finetune", name, p, ["model", "primitives", "finetune"]) as tr:
+        result = run(cfg, out or Path("models/finetune") / name, log_fn=_printer(log_every, tr and tr.log_fn),
+                     resume=resume)
+        if tr is not None:
+            tr.log_metrics_json(metrics or Path("reports/metrics") / f"finetune@{name}.json", result)
+
+
+COMMANDS = {"pretrain": pretrain, "finetune": finetune}

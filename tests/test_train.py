@@ -1,0 +1,228 @@
+"""Training: every variant's step reaches every trainable parameter, the non-finite guard, the
+augmentation, the schedule, the batch stream, configs, and end-to-end pretrain/finetune runs."""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from train_fixtures import FinetuneItems, PretrainItems  # noqa: E402
+
+from lada.train import FinetuneConfig, PretrainConfig, finetune, pretrain  # noqa: E402
+from lada.train.augment import augment, center_crop, hsv_to_rgb, rgb_to_hsv  # noqa: E402
+from lada.train.config import AugmentConfig, diff_keys  # noqa: E402
+from lada.train.data import BatchStream, collate  # noqa: E402
+from lada.train.loop import NonFiniteError, lr_factor  # noqa: E402
+from lada.train.normalize import compute_stats  # noqa: E402
+
+torch.set_num_threads(1)
+TINY = dict(batch_size=8, eval_every=100, eval_batches=2, checkpoint_every=100, optim={"warmup_steps": 1})
+
+
+@pytest.mark.parametrize("variant", ["lada", "no_scl", "no_aw", "clip_rt"])
+def test_one_step_of_each_variant_reaches_every_trainable_parameter(variant):
+    from lada.model import LadaModel
+    from lada.train.objectives import LossWeighting, PretrainObjective
+    from lada.train.pretraining import _collate
+    torch.manual_seed(0)
+    cfg = PretrainConfig(variant=variant, **TINY)
+    obj = PretrainObjective(LadaModel(cfg.model, cfg.spec()), cfg)
+    ds = PretrainItems(8)
+    batch = _collate([ds[i] for i in range(8)], motion=variant == "clip_rt")
+    terms = obj(augment(batch["image"], cfg.augment, torch.Generator().manual_seed(0)), batch)
+    expected = {"L_CL"} if variant == "clip_rt" else {"L_a", "L_m", "L_CL", "L_IL"}
+    assert set(terms) == expected
+    w_il, w_cl = LossWeighting(cfg)(float(terms["L_IL"].item()) if "L_IL" in terms else 0.0, terms["L_CL"].item())
+    if variant == "no_aw":
+        assert (w_il, w_cl) == (0.5, 0.5)
+    elif variant != "clip_rt":
+        assert math.isclose(w_il, terms["L_IL"].item() / (terms["L_IL"].item() + terms["L_CL"].item()), rel_tol=1e-6)
+    total = w_cl * terms["L_CL"] + (w_il * terms["L_IL"] if "L_IL" in terms else 0)
+    total.backward()
+    trainable = [(n, p) for n, p in obj.named_parameters() if p.requires_grad]
+    assert len(trainable) > 20
+    no_grad = [n for n, p in trainable if p.grad is None or not p.grad.abs().sum() > 0]
+    assert no_grad == [], f"{variant}: no gradient reaches {no_grad}"
+    frozen = {n.split(".")[1] for n, p in obj.named_parameters() if not p.requires_grad and n.startswith("model.")}
+    assert "action_head" in frozen                       # pretraining never trains the action head
+
+
+def test_no_scl_uses_hard_targets_and_lada_soft():
+    from lada.soft_labels import hard_label_matrix, soft_label_matrix
+    t, r, g = torch.tensor([0, 0, 1]), torch.tensor([2, 2, 2]), torch.tensor([1, 0, 1])
+    assert hard_label_matrix(t, r, g)[0].tolist() == [1, 0, 0]
+    assert soft_label_matrix(t, r, g)[0, 1].item() == pytest.approx(2 / 3)
+
+
+def test_pretrain_end_to_end_logs_and_metrics(tmp_path):
+    logs = []
+    cfg = PretrainConfig(steps=2, **TINY)
+    m = pretrain(cfg, tmp_path, log_fn=lambda d, s: logs.append((s, d)), train_data=PretrainItems(24),
+                 heldout_data=PretrainItems(16, seed=1))
+    step_logs = [d for s, d in logs if "L_a" in d]
+    assert [s for s, d in logs if "L_a" in d] == [1, 2]
+    for key in ("L_a", "L_m", "L_IL", "w_IL", "w_CL", "lr", "grad_norm", "samples_per_s"):
+        assert all(math.isfinite(d[key]) for d in step_logs), key
+    h = m["heldout"]
+    for k in ("translation", "rotation", "gripper"):
+        assert 0 <= h["primitive_accuracy"][k] <= 1 and 0 < h["majority_accuracy"][k] <= 1
+    assert 0 <= h["retrieval_accuracy"] <= 1 and h["samples"] == 16
+    assert (tmp_path / "checkpoints" / "last.pt").is_file() and (tmp_path / "model.pt").is_file()
+
+
+def test_clip_rt_pretrain_reports_class_and_primitive_accuracy(tmp_path):
+    m = pretrain(PretrainConfig(variant="clip_rt", steps=1, **TINY), tmp_path, train_data=PretrainItems(16),
+                 heldout_data=PretrainItems(8, seed=1))
+    assert 0 <= m["heldout"]["class_accuracy"] <= 1 and set(m["heldout"]["primitive_accuracy"]) == {
+        "translation", "rotation", "gripper"}
+
+
+def test_nonfinite_loss_stops_before_the_optimizer_step(tmp_path):
+    data = FinetuneItems(8, chunk=4, nan_at=3)
+    stats = compute_stats(FinetuneItems(8, chunk=4).chunks.reshape(-1, 7))
+    cfg = FinetuneConfig(model={"chunk": 4}, steps=3, **TINY)
+    with pytest.raises(NonFiniteError, match=r"step 1: non-finite loss term L1"):
+        finetune(cfg, tmp_path, train_data=data, heldout_data=FinetuneItems(8, chunk=4), action_stats=stats)
+    assert not (tmp_path / "checkpoints" / "last.pt").exists()
+
+
+def test_nonfinite_gradient_names_step_and_parameter(tmp_path, monkeypatch):
+    from lada.train import objectives
+    forward = objectives.PretrainObjective.forward
+    calls = []
+
+    def poisoned(self, images, batch):
+        terms = forward(self, images, batch)
+        calls.append(1)
+        if len(calls) == 2:    # step 2: finite loss, NaN gradient
+            terms["L_IL"].register_hook(lambda g: g * float("nan"))
+        return terms
+
+    monkeypatch.setattr(objectives.PretrainObjective, "forward", poisoned)
+    before = {}
+    with pytest.raises(NonFiniteError, match=r"step 2: non-finite gradient .* in model\."):
+        pretrain(PretrainConfig(steps=3, **dict(TINY, checkpoint_every=1)), tmp_path,
+                 log_fn=lambda d, s: before.setdefault(s, d), train_data=PretrainItems(16),
+                 heldout_data=PretrainItems(8))
+    assert list(before) == [1]                  # step 2 never logged: no optimizer step was taken
+    from lada.train import checkpoint as C
+    assert C.load(tmp_path / "checkpoints" / "last.pt")["step"] == 1
+
+
+def test_finetune_end_to_end_and_resume_refuses_other_config(tmp_path):
+    cfg = FinetuneConfig(model={"chunk": 4}, steps=2, **TINY)
+    m = finetune(cfg, tmp_path, train_data=FinetuneItems(16, chunk=4), heldout_data=FinetuneItems(8, chunk=4, seed=1))
+    assert m["heldout"]["l1"] > 0 and m["heldout"]["l1_mean_action"] > 0
+    other = FinetuneConfig(model={"chunk": 4}, steps=2, **dict(TINY, optim={"warmup_steps": 1, "lr": 1e-2}))
+    with pytest.raises(ValueError, match=r"differing keys: optim\.lr"):
+        finetune(other, tmp_path, resume=True, train_data=FinetuneItems(16, chunk=4), heldout_data=FinetuneItems(8, chunk=4))
+
+
+def test_finetune_from_pretrained_loads_encoder_and_checks_model(tmp_path):
+    pretrain(PretrainConfig(steps=1, **TINY), tmp_path / "pre", train_data=PretrainItems(8), heldout_data=PretrainItems(8))
+    ck = torch.load(tmp_path / "pre" / "model.pt", weights_only=True)
+    cfg = FinetuneConfig(model={"chunk": 4}, steps=1, pretrained=str(tmp_path / "pre" / "model.pt"), **TINY)
+    finetune(cfg, tmp_path / "ft", train_data=FinetuneItems(8, chunk=4), heldout_data=FinetuneItems(8, chunk=4))
+    ft = torch.load(tmp_path / "ft" / "checkpoints" / "last.pt", weights_only=True)
+    assert ft["pretrained_from"]["step"] == 1
+    # fine-tuning moved the weights away from the pretrained ones but started from them (not random)
+    w = "film.proj.bias"
+    assert torch.allclose(ck["model"][w], ft["model"][w], atol=0.05) and not torch.equal(ck["model"][w], ft["model"][w])
+    bad = FinetuneConfig(model={"chunk": 4, "hidden_dim": 64}, steps=1, pretrained=str(tmp_path / "pre" / "model.pt"), **TINY)
+    with pytest.raises(ValueError, match="hidden_dim"):
+        finetune(bad, tmp_path / "ft2", train_data=FinetuneItems(8, chunk=4), heldout_data=FinetuneItems(8, chunk=4))
+
+
+def test_augment_matches_hsv_reference_and_is_seeded():
+    import matplotlib.colors as mc
+    x = torch.rand(2, 3, 5, 7)
+    ref = mc.rgb_to_hsv(x.permute(0, 2, 3, 1).numpy())
+    assert np.allclose(rgb_to_hsv(x).permute(0, 2, 3, 1).numpy(), ref, atol=1e-5)
+    assert torch.allclose(hsv_to_rgb(rgb_to_hsv(x)), x, atol=1e-5)
+    imgs = torch.randint(0, 256, (4, 32, 32, 3), dtype=torch.uint8)
+    cfg = AugmentConfig()
+    a = augment(imgs, cfg, torch.Generator().manual_seed(1))
+    assert a.dtype == torch.uint8 and a.shape == imgs.shape
+    assert torch.equal(a, augment(imgs, cfg, torch.Generator().manual_seed(1)))
+    assert not torch.equal(a, augment(imgs, cfg, torch.Generator().manual_seed(2)))
+    # two ranks' halves of a global batch augment like the whole batch in one process
+    halves = torch.cat([augment(imgs[:2], cfg, torch.Generator().manual_seed(1), (0, 4)),
+                        augment(imgs[2:], cfg, torch.Generator().manual_seed(1), (2, 4))])
+    assert torch.equal(halves, a)
+    off = AugmentConfig(crop_scale=1.0, brightness=0.0, contrast=(1.0, 1.0), saturation=(1.0, 1.0), hue=0.0)
+    assert torch.equal(augment(imgs, off), imgs)
+    assert torch.equal(center_crop(imgs, 1.0), imgs) and center_crop(imgs, 0.9).shape == imgs.shape
+
+
+def test_lr_schedule_warmup_then_cosine():
+    f = [lr_factor(s, 10, 100, 0.1) for s in range(100)]
+    assert f[0] == pytest.approx(0.1) and f[9] == pytest.approx(1.0)
+    assert all(a >= b for a, b in zip(f[10:], f[11:]))
+    assert lr_factor(100, 10, 100, 0.1) == pytest.approx(0.1)
+
+
+def test_batch_stream_shards_and_resumes():
+    ds = PretrainItems(10)
+    one = BatchStream(ds, 4, seed=3)
+    full = [next(one)["action"] for _ in range(6)]                   # crosses epoch boundaries
+    r0, r1 = BatchStream(ds, 4, 0, 2, seed=3), BatchStream(ds, 4, 1, 2, seed=3)
+    for b in full[:3]:
+        assert torch.equal(torch.cat([next(r0)["action"], next(r1)["action"]]), b)
+    resumed = BatchStream(ds, 4, seed=3)
+    resumed.load_state_dict({"batches": 4, "epoch": 0})
+    assert torch.equal(next(resumed)["action"], full[4])
+
+
+def test_configs_validate_and_round_trip():
+    cfg = PretrainConfig(variant="no_aw", steps=5, optim={"lr": 1e-3})
+    again = PretrainConfig.from_dict(cfg.to_dict())
+    assert again == cfg and diff_keys(cfg.to_dict(), again.to_dict()) == []
+    assert diff_keys(cfg.to_dict(), PretrainConfig(variant="no_aw", steps=6).to_dict()) == ["optim.lr", "steps"]
+    with pytest.raises(ValueError, match="variant"):
+        PretrainConfig(variant="nope")
+    with pytest.raises(ValueError, match=r"unknown PretrainConfig keys \['bogus'\]"):
+        PretrainConfig.from_dict({"bogus": 1})
+    with pytest.raises(ValueError, match="task_ratio"):
+        FinetuneConfig(task_ratio=1.5)
+    assert collate([{"a": torch.zeros(2), "s": "x"}] * 3)["a"].shape == (3, 2)
+
+
+def test_stages_train_from_frames_directories(tmp_path):
+    """The real datasets (lada.data.frames) through the stage commands and params sections."""
+    import json
+
+    import yaml
+
+    from pipeline.stages import train as stage
+    from train_fixtures import write_frames
+    write_frames(tmp_path / "frames", episodes=8, steps=6)
+    run = dict(batch_size=4, steps=2, eval_every=100, eval_batches=2, checkpoint_every=1, heldout_fraction=0.3,
+               optim={"warmup_steps": 1})
+    params = {"model": {"chunk": 4}, "primitives": {},
+              "pretrain": dict(run, sources={"fixture": str(tmp_path / "frames")}, shuffle_buffer=8,
+                               variants={"no_aw": {"fixed_weights": [0.3, 0.7]}}),
+              "finetune": dict(run, benchmarks={"fix": {"sources": {"fixture": str(tmp_path / "frames")}, "chunk": 3}},
+                               task_ratio=0.5)}
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
+    stage.pretrain(variant="no_aw", params=tmp_path / "params.yaml", out=tmp_path / "pre",
+                   metrics=tmp_path / "m" / "pretrain@no_aw.json", resume=False, log_every=1)
+    m = json.loads((tmp_path / "m" / "pretrain@no_aw.json").read_text())
+    assert set(m["heldout"]["primitive_accuracy"]) == {"translation", "rotation", "gripper"}
+    assert m["train"]["w_CL"] == 0.7 and m["heldout"]["samples"] > 0
+    stage.finetune(variant="no_aw", benchmark="fix", params=tmp_path / "params.yaml", pretrained=tmp_path / "pre" / "model.pt",
+                   out=tmp_path / "ft", metrics=tmp_path / "m" / "ft.json", resume=False, log_every=1)
+    f = json.loads((tmp_path / "m" / "ft.json").read_text())
+    assert f["heldout"]["l1"] > 0 and f["heldout"]["l1_mean_action"] > 0 and f["heldout"]["chunk_positions"] == 3
+    ck = torch.load(tmp_path / "ft" / "model.pt", weights_only=True)
+    assert ck["config"]["pretrained"] == str(tmp_path / "pre" / "model.pt") and ck["model"]["action_head.4.bias"].shape == (21,)
+    # resuming the finished run with the same params is a no-op that re-evaluates
+    stage.finetune(variant="no_aw", benchmark="fix", params=tmp_path / "params.yaml", pretrained=tmp_path / "pre" / "model.pt",
+                   out=tmp_path / "ft", metrics=tmp_path / "m" / "ft2.json", resume=True, log_every=1)
+    again = json.loads((tmp_path / "m" / "ft2.json").read_text())
+    assert again["heldout"] == f["heldout"] and again["train"]["L1"] == f["train"]["L1"]
