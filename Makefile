@@ -14,7 +14,7 @@ setup:
 	bash scripts/setup.sh
 
 repro: setup
-	dvc repro
+	lada repro
 
 test: setup
 	python -m pytest -q
