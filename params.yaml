@@ -33,14 +33,14 @@ demos:                           # `lada demos` per corpus: scripted experts, re
     libero_object: {tasks: "0,1", per_task: 3}
     libero_goal: {tasks: "1,2,5", per_task: 3}
     libero_10: {tasks: "0,1", per_task: 2}
-    libero_90: {tasks: "0-3", per_task: 2}
+    libero_90: {tasks: "0-2", per_task: 2}
     Coffee_D0: {tasks: "0", per_task: 2}
     Coffee_D1: {tasks: "0", per_task: 2}
-    Stack_D0: {tasks: "0", per_task: 3}
+    Stack_D0: {tasks: "0", per_task: 2}
     Stack_D1: {tasks: "0", per_task: 2}
-    StackThree_D0: {tasks: "0", per_task: 3}
+    StackThree_D0: {tasks: "0", per_task: 2}
     StackThree_D1: {tasks: "0", per_task: 2}
-    Threading_D0: {tasks: "0", per_task: 3}
+    Threading_D0: {tasks: "0", per_task: 2}
     ThreePieceAssembly_D0: {tasks: "0", per_task: 2}
     ThreePieceAssembly_D1: {tasks: "0", per_task: 2}
 
@@ -83,10 +83,10 @@ pretrain:                        # lada.train.PretrainConfig; corpus = libero_90
     ThreePieceAssembly_D1: data/labelled/ThreePieceAssembly_D1
   heldout_fraction: 0.15
   batch_size: 32
-  steps: 150
+  steps: 120
   temperature: 0.07
   lam: 1.0
-  eval_every: 75
+  eval_every: 60
   eval_batches: 4
   checkpoint_every: 50
   optim: {lr: 0.0003, warmup_steps: 15}
@@ -94,10 +94,10 @@ pretrain:                        # lada.train.PretrainConfig; corpus = libero_90
 finetune:                        # lada.train.FinetuneConfig, one entry per fine-tuning benchmark
   heldout_fraction: 0.15
   batch_size: 32
-  steps: 120
-  eval_every: 60
+  steps: 80
+  eval_every: 40
   eval_batches: 4
-  checkpoint_every: 60
+  checkpoint_every: 40
   optim: {lr: 0.0003, warmup_steps: 10}
   benchmarks:
     libero:                      # multi-task over the four LIBERO suites
@@ -122,31 +122,35 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
     # generalization study: LIBERO-Goal with the held-out instructions kept at r% of their demos
     goal_r0:
       chunk: 8
+      steps: 50
       sources: {libero_goal: data/labelled/libero_goal}
       task_ratio: {"push the plate to the front of the stove": 0.0, "put the wine bottle on top of the cabinet": 0.0}
     goal_r20:
       chunk: 8
+      steps: 50
       sources: {libero_goal: data/labelled/libero_goal}
       task_ratio: {"push the plate to the front of the stove": 0.2, "put the wine bottle on top of the cabinet": 0.2}
     goal_r50:
       chunk: 8
+      steps: 50
       sources: {libero_goal: data/labelled/libero_goal}
       task_ratio: {"push the plate to the front of the stove": 0.5, "put the wine bottle on top of the cabinet": 0.5}
     goal_r100:
       chunk: 8
+      steps: 50
       sources: {libero_goal: data/labelled/libero_goal}
       task_ratio: {"push the plate to the front of the stove": 1.0, "put the wine bottle on top of the cabinet": 1.0}
     # multi-task study: single-task fine-tunes (the multi-task model is `mimicgen` above)
-    single_Stack: {chunk: 4, sources: {Stack_D0: data/labelled/Stack_D0}}
-    single_StackThree: {chunk: 4, sources: {StackThree_D0: data/labelled/StackThree_D0}}
-    single_Threading: {chunk: 4, sources: {Threading_D0: data/labelled/Threading_D0}}
+    single_Stack: {chunk: 4, steps: 50, sources: {Stack_D0: data/labelled/Stack_D0}}
+    single_StackThree: {chunk: 4, steps: 50, sources: {StackThree_D0: data/labelled/StackThree_D0}}
+    single_Threading: {chunk: 4, steps: 50, sources: {Threading_D0: data/labelled/Threading_D0}}
 
 # ---- evaluation (protocols of DESIGN.md; fewer tasks and trials in this profile) ------------------
 eval:
   libero:
     suites: [libero_spatial, libero_object, libero_goal, libero_10]
     tasks: {libero_spatial: [0, 1], libero_object: [0, 1], libero_goal: [1, 2], libero_10: [0, 1]}  # paper: all 10
-    trials: 2                    # init states per task (paper: 50)
+    trials: 1                    # init states per task (paper: 50)
     workers: 2
     videos_per_task: 1
   mimicgen:
@@ -161,7 +165,7 @@ generalization:                  # LIBERO-Goal (paper §4.3); the held-out instr
   cross_task: ["push the plate to the front of the stove"]
   similar_task: ["put the wine bottle on top of the cabinet"]
   ratios: [0, 20, 50, 100]
-  trials: 2
+  trials: 1
 
 multitask:                       # MimicGen single- vs multi-task (paper's multi-task figure)
   tasks: {Stack: Stack_D0, StackThree: StackThree_D0, Threading: Threading_D0}
