@@ -1,10 +1,14 @@
 """Scripted LIBERO experts from privileged state, composed per task from its BDDL goal predicates.
 
 A task's goal (``parsed_problem["goal_state"]``, e.g. ``[["in", "alphabet_soup_1",
-"basket_1_contain_region"]]``) becomes a list of skills run in order: ``On``/``In`` -> pick and
-place, ``Close`` -> push a drawer shut, ``TurnOn``/``TurnOff`` -> turn a stove knob. New tasks need
-no new code where their predicates are covered. Every skill emits the 7-D OSC_POSE action a policy
-emits ([-1, 1] = +-5 cm, +-0.5 rad per step; gripper -1 open, +1 close).
+"basket_1_contain_region"]]``) becomes a list of skills (the non-pick ones live in
+:mod:`lada.sim.experts_articulated`): ``On``/``In`` -> pick and place (``In`` a closed drawer
+opens it first), ``Open``/``Close`` a drawer -> pull its handle bar / push it shut, ``Close`` a
+hinged door -> push it along its arc, ``TurnOn``/``TurnOff`` -> turn a stove knob. Skills run
+opening first, then knobs, placing, and closing last. New tasks need no new code where their
+predicates are covered; an uncovered one (``Open`` a hinged door) raises naming it. Every skill
+emits the 7-D OSC_POSE action a policy emits ([-1, 1] = +-5 cm, +-0.5 rad per step; gripper -1
+open, +1 close).
 
 What mattered (DESIGN.md): a small integral term in the position loop (proportional OSC stops
 2-3 cm short), gripper pointing down with yaw taken from the live finger pads, grasps scored
@@ -64,18 +68,30 @@ class Hand:
     def reset_integral(self) -> None:
         self.integral[:] = 0.0
 
+    def approach_axis(self) -> np.ndarray:
+        """World direction the palm points (the grip site's z axis) (3,)."""
+        return self.rot() @ self.approach_local
+
     def action(self, target: np.ndarray, yaw_axis: np.ndarray | None, grip: float,
-               max_step: float = 1.0, kp: float = 1.2, ki: float = 0.08) -> np.ndarray:
-        """OSC_POSE action (7,) moving the grip site to ``target`` (3,), fingers along ``yaw_axis``."""
+               max_step: float = 1.0, kp: float = 1.2, ki: float = 0.08,
+               approach: np.ndarray = DOWN) -> np.ndarray:
+        """OSC_POSE action (7,) moving the grip site to ``target`` (3,), fingers along ``yaw_axis``.
+
+        ``approach`` (3,) is where the palm points: down for table-top grasps, horizontal for a
+        drawer handle. The closing axis is ``yaw_axis`` made orthogonal to it.
+        """
         err = np.asarray(target, dtype=np.float64) - self.pos()
         self.integral = np.clip(self.integral + err, -0.15, 0.15)
         a_pos = np.clip((kp * err + ki * self.integral) / POS_SCALE, -max_step, max_step)
         rot = self.rot()
+        approach = np.asarray(approach, dtype=np.float64)
         u = self.closing_axis() if yaw_axis is None else np.asarray(yaw_axis, dtype=np.float64)
-        u = np.array([u[0], u[1], 0.0])
+        u = u - approach * (u @ approach) / (approach @ approach)
+        if np.linalg.norm(u) < 1e-6:             # live axis along the new approach: any orthogonal one
+            u = np.cross(approach, [0.0, 0.0, 1.0] if abs(approach[2]) < 0.9 else [1.0, 0.0, 0.0])
         if u @ self.closing_axis() < 0:          # the fingers are symmetric: take the nearer sign
             u = -u
-        desired = frame(u, DOWN) @ frame(self.close_local, self.approach_local).T
+        desired = frame(u, approach) @ frame(self.close_local, self.approach_local).T
         a_rot = np.clip(axis_angle_of(desired @ rot.T) / ROT_SCALE, -1.0, 1.0)
         return np.concatenate([a_pos, a_rot, [grip]])
 
@@ -118,6 +134,13 @@ class PickPlace:
             surface = float(below[:, 2].max()) if len(below) else float(xyz[2])
             # Clearance: the whole parent (basket walls), or the carried object knocks it away.
             top = float(pts[:, 2].max()) if len(pts) else surface
+            site = raw.object_sites_dict[self.target]
+            if getattr(site, "joints", None) and parent in raw.obj_body_id:
+                from lada.sim.experts_articulated import drawer_place_xy
+
+                xy_in = drawer_place_xy(raw, self.target, self._obj_points(raw), xyz, site)
+                if xy_in is not None:
+                    return xy_in, surface, max(top, surface)
             return xyz[:2], surface, max(top, surface)
         pos = np.array(d.xpos[_body_id(raw, self.target)])
         pts = body_points(m, d, _body_id(raw, self.target))
@@ -185,7 +208,9 @@ class PickPlace:
             if self.t >= 12:
                 held = hand.opening() > (0.002 if self.rim else 0.006)
                 if held:
-                    self.drop = float(hand.pos()[2] - self._obj_points(raw)[:, 2].min())
+                    self.bottom0 = float(self._obj_points(raw)[:, 2].min())
+                    self.hand_z0 = float(hand.pos()[2])
+                    self.drop = float(hand.pos()[2] - self.bottom0)
                     self._go("lift", hand)
                 else:
                     self.tries += 1
@@ -206,7 +231,13 @@ class PickPlace:
             tgt = np.array([*hand.pos()[:2], max(carry_z, self.grasp[2] + 0.1)])
             a = hand.action(tgt, self.yaw_axis, 1.0)
             if hand.pos()[2] > tgt[2] - 0.02 or self.t > 60:
-                self._go("carry", hand)
+                # A nearly closed gripper on a thin rim can be holding nothing: check the object rose.
+                hand_rise = hand.pos()[2] - self.hand_z0
+                if hand_rise > 0.02 and obj_pts[:, 2].min() - self.bottom0 < 0.5 * hand_rise - 0.005:
+                    self.tries += 1
+                    self._go("retry" if self.tries < 3 else "failed", hand)
+                else:
+                    self._go("carry", hand)
             return a, False
         if self.phase == "carry":
             tgt = np.array([*steer, max(carry_z, self.grasp[2] + 0.1)])
@@ -241,7 +272,7 @@ class LiberoExpert:
 
     def reset(self, env: Any) -> None:
         self.hand = Hand(env)
-        self.skills = plan_skills(env.raw.parsed_problem["goal_state"], self.task)
+        self.skills = plan_skills(env.raw.parsed_problem["goal_state"], self.task, env.raw)
         self.k = 0
 
     def act(self, env: Any) -> np.ndarray:
@@ -255,17 +286,52 @@ class LiberoExpert:
         return self.hand.action(self.hand.pos(), None, -1.0)   # all skills done: hold still
 
 
-def plan_skills(goal: list[list[str]], task: TaskSpec) -> list[Any]:
-    """BDDL goal predicates -> skills; raises naming the predicate when one is not covered."""
+# Skill order: open what must be opened, turn knobs before pots sit next to them, place, then close
+# (a drawer or microwave is closed only after the object is in it).
+_ORDER = {"open": 0, "turnon": 1, "turnoff": 1, "on": 2, "in": 2, "close": 3}
+
+
+def plan_skills(goal: list[list[str]], task: TaskSpec, raw: Any = None) -> list[Any]:
+    """BDDL goal predicates -> skills; raises naming the predicate when one is not covered.
+
+    With the env's ``raw`` domain, ``In`` a closed drawer's region first opens that drawer.
+    """
+    from lada.sim.experts_articulated import DoorClose, Drawer, Knob
+
     skills: list[Any] = []
-    for pred in goal:
+    preds = sorted(goal, key=lambda p: _ORDER.get(p[0].lower(), 9))   # stable: BDDL order within a kind
+    opened: set[str] = set()
+    for pred in preds:
         name = pred[0].lower()
         if name in ("on", "in") and len(pred) == 3:
-            skills.append(PickPlace(pred[1], pred[2]))
+            tgt = pred[2]
+            if (name == "in" and raw is not None and tgt in raw.object_sites_dict
+                    and raw.object_sites_dict[tgt].joints and tgt not in opened
+                    and _is_drawer(raw, tgt) and not raw.object_states_dict[tgt].is_open()):
+                skills.append(Drawer(tgt, want_open=True))
+                opened.add(tgt)
+            skills.append(PickPlace(pred[1], tgt))
+        elif name in ("open", "close") and len(pred) == 2 and _is_drawer(raw, pred[1]):
+            skills.append(Drawer(pred[1], want_open=name == "open"))
+            opened.add(pred[1])
+        elif name == "close" and len(pred) == 2:
+            skills.append(DoorClose(pred[1]))
+        elif name in ("turnon", "turnoff") and len(pred) == 2:
+            skills.append(Knob(pred[1], want_on=name == "turnon"))
         else:
             raise NotImplementedError(f"{task.suite} task {task.task_id} ({task.name}): no expert skill "
                                       f"for predicate {pred}")
     return skills
+
+
+def _is_drawer(raw: Any, name: str) -> bool:
+    """True when ``name``'s articulation is a slide joint (a drawer), False for a hinge (a door)."""
+    if raw is None:
+        return True
+    from lada.sim.experts_articulated import _joint_of
+
+    jid, _ = _joint_of(raw, name)
+    return int(raw.sim.model._model.jnt_type[jid]) == 2
 
 
 def make_libero_expert(task: TaskSpec) -> LiberoExpert:
