@@ -39,7 +39,7 @@ demos:                           # `lada demos` per corpus: scripted experts, re
     Stack_D0: {tasks: "0", per_task: 2}
     Stack_D1: {tasks: "0", per_task: 2}
     StackThree_D0: {tasks: "0", per_task: 2}
-    StackThree_D1: {tasks: "0", per_task: 2}
+    StackThree_D1: {tasks: "0", per_task: 4}
     Threading_D0: {tasks: "0", per_task: 2}
     ThreePieceAssembly_D0: {tasks: "0", per_task: 2}
     ThreePieceAssembly_D1: {tasks: "0", per_task: 2}

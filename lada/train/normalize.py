@@ -26,6 +26,12 @@ def read_stats(frames_dir: str | Path) -> dict[str, list[float]]:
     if not path.is_file():
         raise FileNotFoundError(f"action statistics not found: {path}")
     d = json.loads(path.read_text())
+    if "mean" not in d:
+        # `lada ingest` writes {dataset name: stats}: one entry per dataset in the frames dir
+        parts = [validate_stats(v, f"{path}[{name}]") for name, v in sorted(d.items()) if isinstance(v, Mapping)]
+        if not parts:
+            raise ValueError(f"{path}: no action statistics (expected mean/std/... or {{dataset: stats}})")
+        return parts[0] if len(parts) == 1 else merge_stats(parts)
     return validate_stats(d, str(path))
 
 
