@@ -141,9 +141,9 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
       sources: {libero_goal: data/labelled/libero_goal}
       task_ratio: {"push the plate to the front of the stove": 1.0, "put the wine bottle on top of the cabinet": 1.0}
     # multi-task study: single-task fine-tunes (the multi-task model is `mimicgen` above)
-    single_Stack: {chunk: 4, steps: 50, sources: {Stack_D0: data/labelled/Stack_D0}}
-    single_StackThree: {chunk: 4, steps: 50, sources: {StackThree_D0: data/labelled/StackThree_D0}}
-    single_Threading: {chunk: 4, steps: 50, sources: {Threading_D0: data/labelled/Threading_D0}}
+    single_Stack: {chunk: 4, steps: 50, heldout_fraction: 0.5, sources: {Stack_D0: data/labelled/Stack_D0}}
+    single_StackThree: {chunk: 4, steps: 50, heldout_fraction: 0.5, sources: {StackThree_D0: data/labelled/StackThree_D0}}
+    single_Threading: {chunk: 4, steps: 50, heldout_fraction: 0.5, sources: {Threading_D0: data/labelled/Threading_D0}}
 
 # ---- evaluation (protocols of DESIGN.md; fewer tasks and trials in this profile) ------------------
 eval:
