@@ -13,6 +13,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
 # stage commands run inside MLflow runs: tests track into a throw-away store, never the repo's
+os.environ.setdefault("LADA_CURVES_DIR", tempfile.mkdtemp(prefix="lada-curves-"))
 os.environ.setdefault("MLFLOW_TRACKING_URI", f"sqlite:///{tempfile.mkdtemp(prefix='lada-mlflow-')}/mlflow.db")
 
 

@@ -42,7 +42,7 @@ def _tracked(stage: str, item: str, params: dict[str, Any], keys: list[str]) -> 
         return
     from pipeline import tracking
     with tracking.stage_run(stage, item, params, keys=[k for k in keys if k in params],
-                            curve_path=Path("reports/curves") / f"{stage}@{item}.csv") as run:
+                            curve_path=Path(os.environ.get("LADA_CURVES_DIR", "reports/curves")) / f"{stage}@{item}.csv") as run:
         yield run
 
 
