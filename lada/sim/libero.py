@@ -17,8 +17,9 @@ from typing import Any
 
 import numpy as np
 
+from lada.sim.scene_env import RobosuiteSceneMixin
 from lada.sim.base import LIBERO_SUITES, EvalProtocol, TaskSpec, register_suite
-from lada.sim.render import RenderConfig, SceneRenderer, set_flat_state
+from lada.sim.render import RenderConfig, SceneRenderer
 
 # DESIGN.md, LIBERO protocol (OpenVLA-OFT / CLIP-RT): env steps after the 10 no-op wait steps.
 MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400}
@@ -82,7 +83,7 @@ def load_init_states(task: TaskSpec) -> np.ndarray:
     return states
 
 
-class LiberoEnv:
+class LiberoEnv(RobosuiteSceneMixin):
     """One LIBERO scene (:class:`lada.sim.base.SimEnv`). Actions: OSC_POSE (7,) in [-1, 1].
 
     ``raw`` is the robosuite environment (``BDDLBaseDomain``); experts read privileged state from it.
@@ -182,36 +183,8 @@ class LiberoEnv:
             self._renderer = SceneRenderer(self.sim.model._model, self.render_cfg)
         return self._renderer.render_state(self.sim.data._data, state)
 
-    @property
-    def renders(self) -> int:
-        return 0 if self._renderer is None else self._renderer.renders
-
-    def get_state(self) -> np.ndarray:
-        return np.asarray(self.sim.get_state().flatten(), dtype=np.float64)
-
-    def set_state(self, state: np.ndarray) -> None:
-        set_flat_state(self.sim.model._model, self.sim.data._data, state)
-
     def success(self) -> bool:
         return bool(self._env.check_success())
-
-    def robot_state(self) -> np.ndarray:
-        """(8,) float32 proprio: eef pos (3), eef axis-angle (3), gripper finger qpos (2) — the OXE LIBERO state."""
-        from robosuite.utils.transform_utils import convert_quat, quat2axisangle
-
-        robot = self.raw.robots[0]
-        eef = self.sim.data.site_xpos[robot.eef_site_id]
-        # Same quantities as robosuite's robot0_eef_pos / robot0_eef_quat observables.
-        quat = convert_quat(self.sim.data.get_body_xquat(robot.robot_model.eef_name), to="xyzw")
-        grip = self.sim.data.qpos[robot._ref_gripper_joint_pos_indexes]
-        return np.concatenate([eef, quat2axisangle(quat), grip]).astype(np.float32)
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-        with contextlib.suppress(Exception):
-            self._env.close()
 
 
 def make_libero_env(task: TaskSpec, **render_options: Any) -> LiberoEnv:

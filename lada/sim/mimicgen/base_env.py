@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from lada.sim.scene_env import RobosuiteSceneMixin
 from lada.sim.base import TaskSpec
 from lada.sim.mimicgen.init_states import load_init_states
 from lada.sim.mimicgen.variants import TABLE_TOP, VariantSpec, get_variant
@@ -141,7 +142,7 @@ class MimicGenEnv(SingleArmEnv):
         return float(self._check_success())
 
 
-class MimicGenSimEnv:
+class MimicGenSimEnv(RobosuiteSceneMixin):
     """One MimicGen variant as a :class:`lada.sim.base.SimEnv`. ``raw`` is the robosuite env."""
 
     def __init__(self, task: TaskSpec, **render_options: Any) -> None:
@@ -213,34 +214,5 @@ class MimicGenSimEnv:
     def render_state(self, state: np.ndarray) -> dict[str, np.ndarray]:
         return self._get_renderer().render_state(self.sim.data._data, state)
 
-    @property
-    def renders(self) -> int:
-        return 0 if self._renderer is None else self._renderer.renders
-
-    def get_state(self) -> np.ndarray:
-        return np.asarray(self.sim.get_state().flatten(), dtype=np.float64)
-
-    def set_state(self, state: np.ndarray) -> None:
-        from lada.sim.render import set_flat_state
-
-        set_flat_state(self.sim.model._model, self.sim.data._data, state)
-
     def success(self) -> bool:
         return bool(self._env._check_success())
-
-    def robot_state(self) -> np.ndarray:
-        """(8,) float32: eef pos (3), eef axis-angle (3), finger qpos (2) — same layout as the LIBERO env."""
-        from robosuite.utils.transform_utils import convert_quat, quat2axisangle
-
-        robot = self._env.robots[0]
-        eef = self.sim.data.site_xpos[robot.eef_site_id]
-        quat = convert_quat(self.sim.data.get_body_xquat(robot.robot_model.eef_name), to="xyzw")
-        grip = self.sim.data.qpos[robot._ref_gripper_joint_pos_indexes]
-        return np.concatenate([eef, quat2axisangle(quat), grip]).astype(np.float32)
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-        with contextlib.suppress(Exception):
-            self._env.close()
