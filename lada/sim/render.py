@@ -58,6 +58,21 @@ def to_policy_view(frame: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(frame[:, ::-1])
 
 
+def _load_triton_before_gl() -> None:
+    """Load triton's LLVM before the GL driver's, if triton is installed.
+
+    With ``MUJOCO_GL=egl`` on a machine without a GPU, Mesa's llvmpipe loads the system
+    ``libLLVM``; a later ``import triton`` (which ``torchvision.ops`` -> ``torch._dynamo``
+    triggers, e.g. when a policy is built in a process that has already rendered) then
+    segfaults in its own LLVM's static initialisers. In the other order both coexist
+    (``tests/test_render.py`` checks the render-then-import sequence in a subprocess).
+    """
+    import importlib.util
+
+    if importlib.util.find_spec("triton") is not None:
+        import triton  # noqa: F401
+
+
 def set_flat_state(model: Any, data: Any, state: np.ndarray) -> None:
     """Restore a robosuite-flattened state ``[time, qpos (nq), qvel (nv)]`` (S,) and run ``mj_forward``.
 
@@ -97,6 +112,8 @@ class SceneRenderer:
     def _get(self) -> Any:
         if self._renderer is None:
             import mujoco
+
+            _load_triton_before_gl()
 
             size = self.cfg.image_size
             # The offscreen buffer must hold the frame; robosuite models default to 640x480.
