@@ -13,6 +13,7 @@ stages:
         - lada/sim
         - lada/data/rlds.py
       params:
+        - render
         - demos.workers
         - demos.image_size
         - demos.frame_stride
@@ -144,6 +145,7 @@ stages:
         - lada/policy.py
       params:
         - profile
+        - render
         - eval.libero
       outs:
         - data/eval/libero/${item}
@@ -151,8 +153,8 @@ stages:
         - reports/metrics/eval_libero@${item}.json:
             cache: false
 
-  eval_mimicgen:                           # Table 2 rows
-    foreach: ${variants}
+  eval_mimicgen:                           # Table 2 rows (the ablations are a LIBERO study: Table 3)
+    foreach: ${study_variants}
     do:
       cmd: >-
         lada eval --benchmark mimicgen --variant ${item} --checkpoint models/finetune/${item}-mimicgen/model.pt
@@ -163,6 +165,7 @@ stages:
         - lada/policy.py
       params:
         - profile
+        - render
         - eval.mimicgen
       outs:
         - data/eval/mimicgen/${item}
@@ -183,6 +186,7 @@ stages:
         - lada/policy.py
       params:
         - profile
+        - render
         - generalization
         - eval.libero.workers
       outs:
@@ -204,6 +208,7 @@ stages:
         - lada/policy.py
       params:
         - profile
+        - render
         - multitask
         - eval.mimicgen
       outs:

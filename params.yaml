@@ -22,6 +22,11 @@ model:                           # lada.model.ModelConfig
   chunk: 8                       # overridden per benchmark (LIBERO 8, MimicGen 4)
   freeze: none
 
+# ---- rendering: one set of options for demonstrations and evaluation (training frames = eval frames)
+render:                          # lada.sim.render.RenderConfig; paper: both true (robosuite's defaults)
+  reflections: false             # LIBERO-Goal 128² frame: 171 ms with both on, 108 ms reflections off,
+  multisample: false             # 61 ms both off (python benchmarks/render.py)
+
 # ---- data ------------------------------------------------------------------------------------------
 demos:                           # `lada demos` per corpus: scripted experts, recorded then rendered
   workers: 2

@@ -146,8 +146,16 @@ class LadaModel(nn.Module):
         return self.encode_text(self.tokenize(list(uniq)))[index]
 
     def fuse(self, v: torch.Tensor, l: torch.Tensor) -> torch.Tensor:
-        """FiLM on L2-normalised CLIP features (their scale is arbitrary) -> (B, E)."""
-        return self.film(F.normalize(v, dim=-1), F.normalize(l, dim=-1))
+        """FiLM on CLIP features rescaled to unit RMS per component -> (B, E).
+
+        CLIP features have an arbitrary scale, so they are L2-normalised; they are then multiplied
+        by sqrt(E) so that each component is O(1), the scale the adapter's default-initialised
+        Linear layers expect. At unit L2 norm the components are O(1/sqrt(E)), the adapter's biases
+        dominate its output and every sample maps to nearly the same embedding (measured on the
+        tiny model: mean pairwise cosine 0.999 at initialisation), which stalls both InfoNCE paths
+        at ln(B)."""
+        scale = v.shape[-1] ** 0.5
+        return self.film(F.normalize(v, dim=-1) * scale, F.normalize(l, dim=-1) * scale)
 
     def action_embedding(self, pixels: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
         """A = MLP(FiLM(f_v(V), f_l(L))): (B, 3, S, S), (B, L) -> (B, E), not normalised."""

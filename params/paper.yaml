@@ -31,6 +31,9 @@ model:
   hidden_dim: 512
   chunk: 8
   freeze: none
+render:
+  reflections: true
+  multisample: true
 demos:
   workers: 16
   image_size: 256

@@ -149,3 +149,16 @@ def git_info(root: str | os.PathLike[str] | None = None) -> GitInfo:
 def dvc_experiment() -> str | None:
     """The DVC experiment name: DVC sets ``DVC_EXP_NAME`` for the stages of ``dvc exp run``."""
     return os.environ.get("DVC_EXP_NAME") or None
+
+
+RENDER_KEYS = ("reflections", "multisample")
+
+
+def render_options(params: Mapping[str, Any]) -> dict[str, bool]:
+    """The ``render`` section: render options the demonstration and evaluation stages share, so
+    training frames and evaluation frames are rendered alike. Unknown keys are an error."""
+    section = params.get("render") or {}
+    unknown = sorted(set(section) - set(RENDER_KEYS))
+    if unknown:
+        raise ValueError(f"params render: unknown keys {unknown}; known: {list(RENDER_KEYS)}")
+    return {k: bool(section[k]) for k in RENDER_KEYS if k in section}

@@ -26,6 +26,8 @@ class EvalProtocol:
     image_size: int = 128
     camera: str = "agentview"
     wrist: bool = False
+    reflections: bool = True            # render options: must equal those the training frames used
+    multisample: bool = True
     seed: int = 7
 
     def __post_init__(self) -> None:

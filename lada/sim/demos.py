@@ -44,8 +44,9 @@ class DemoConfig:
     episodes_per_shard: int = 64
     seed: int = 1000                    # demo idx uses seed + idx (evaluation uses init states, seed 7)
     max_steps: int | None = None        # default: the task protocol's max_steps
-    reflections: bool = True
-    shadows: bool = True
+    reflections: bool = True            # render options (lada.sim.render.RenderConfig); the eval
+    shadows: bool = True                # protocol must use the same ones (params `render`)
+    multisample: bool = True
     version: str = "1.0.0"
 
     def __post_init__(self) -> None:
@@ -56,7 +57,7 @@ class DemoConfig:
 
     def render_options(self) -> dict[str, Any]:
         return {"image_size": self.image_size, "wrist": self.wrist, "reflections": self.reflections,
-                "shadows": self.shadows}
+                "shadows": self.shadows, "multisample": self.multisample}
 
 
 # ----------------------------------------------------------------------------- atomic files

@@ -29,6 +29,7 @@ class RenderConfig:
     wrist_camera: str = "robot0_eye_in_hand"
     reflections: bool = True            # off ~halves CPU render time (DESIGN.md); same for demos and eval
     shadows: bool = True
+    multisample: bool = True            # the model's MSAA (robosuite: 4 samples); off ~1.3x faster on CPU
 
     def __post_init__(self) -> None:
         if not 8 <= self.image_size <= 2048:
@@ -119,6 +120,8 @@ class SceneRenderer:
             # The offscreen buffer must hold the frame; robosuite models default to 640x480.
             vis = self.model.vis.global_
             vis.offwidth, vis.offheight = max(vis.offwidth, size), max(vis.offheight, size)
+            if not self.cfg.multisample:     # read when the context's framebuffer is made
+                self.model.vis.quality.offsamples = 0
             self._renderer = mujoco.Renderer(self.model, height=size, width=size)
         return self._renderer
 

@@ -176,10 +176,12 @@ class _EnvCache:
     def get(self, task: TaskSpec, proto: EvalProtocol) -> Any:
         from lada.sim.base import make_env
 
-        key = (task.suite, task.task_id, proto.image_size, proto.camera, proto.wrist)
+        key = (task.suite, task.task_id, proto.image_size, proto.camera, proto.wrist, proto.reflections,
+               proto.multisample)
         if key != self.key:
             self.drop()
-            self.env = make_env(task, image_size=proto.image_size, camera=proto.camera, wrist=proto.wrist)
+            self.env = make_env(task, image_size=proto.image_size, camera=proto.camera, wrist=proto.wrist,
+                                reflections=proto.reflections, multisample=proto.multisample)
             self.key = key
         return self.env
 
@@ -235,9 +237,24 @@ def _build_policy(policy_factory: Callable[[], Policy]) -> tuple[Policy | None, 
         return None, f"policy factory error: {type(e).__name__}: {e}"
 
 
+def _split_threads(threads: int) -> None:
+    """Give this worker ``threads`` CPU threads for rendering and the policy.
+
+    Each worker would otherwise start one llvmpipe render thread and one torch thread per core,
+    so W workers on C cores run ~2·W·C threads; splitting the cores keeps them busy, not thrashing.
+    llvmpipe reads LP_NUM_THREADS when its GL context is made (after this call); torch may already
+    be imported (unpickling the policy factory), so its pool is resized directly."""
+    os.environ.setdefault("LP_NUM_THREADS", str(threads))
+    os.environ.setdefault("OMP_NUM_THREADS", str(threads))
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(threads)
+
+
 def _worker(wid: int, policy_factory: Callable[[], Policy], jobs: Any, results: Any, parts: str,
-            video_dir: str | None) -> None:
+            video_dir: str | None, threads: int = 1) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
+    _split_threads(threads)
     policy, perr = _build_policy(policy_factory)
     cache = _EnvCache()
     while True:
@@ -314,10 +331,12 @@ def _run_pool(policy_factory: Callable[[], Policy], jobs: list[tuple], workers: 
     inflight: dict[int, tuple] = {}
     by_key = {(j[0].suite, j[0].task_id, j[1], j[2].seed): j for j in jobs}
     next_id = 0
+    threads = max(1, (os.cpu_count() or 1) // workers)
 
     def spawn() -> None:
         nonlocal next_id
-        p = ctx.Process(target=_worker, args=(next_id, policy_factory, jq, rq, str(parts), video_dir), daemon=True)
+        p = ctx.Process(target=_worker, args=(next_id, policy_factory, jq, rq, str(parts), video_dir, threads),
+                        daemon=True)
         p.start()
         procs[next_id] = p
         next_id += 1

@@ -37,6 +37,8 @@ def demos(
     frame_stride: int = typer.Option(1, help="render and keep every k-th step"),
     wrist: bool = typer.Option(False, help="also render the wrist camera"),
     image_encoding: str = typer.Option("jpeg", help="jpeg or png"),
+    params: Path = typer.Option(Path("params.yaml"), help="params file: its `render` section (reflections, "
+                                "multisample), shared with the evaluation stages, sets the render options"),
     metrics: Optional[Path] = typer.Option(None, help="metrics JSON (default reports/metrics/demos@<suite>.json)"),
     report: bool = typer.Option(False, "--report", help="run the expert on init states, write nothing"),
     inits: Optional[str] = typer.Option(None, help="with --report: init indices, e.g. 0-9 (default all)"),
@@ -72,8 +74,11 @@ def demos(
         return
     if out is None:
         raise typer.BadParameter("--out is required unless --report")
+    from pipeline.params import load_params, render_options
+
     cfg = D.DemoConfig(per_task=per_task, workers=workers, image_size=image_size, frame_stride=frame_stride,
-                       wrist=wrist, image_encoding=image_encoding)
+                       wrist=wrist, image_encoding=image_encoding,
+                       **render_options(load_params(params) if params.exists() else {}))
     from pipeline import tracking
 
     with tracking.stage_run("demos", suite, {"demos": {**cfg.__dict__, "tasks": tasks}}) as run, bar:

@@ -41,8 +41,12 @@ def provenance(params: dict[str, Any]) -> dict[str, Any]:
 
 
 def run_evaluation(checkpoint: Path, tasks: list[Any], section: dict[str, Any], out: Path, run: Any,
-                   trials: int | None, workers: int) -> dict[str, Any]:
-    """Roll one checkpoint out on ``tasks`` (resumable, records in ``out/episodes.parquet``)."""
+                   trials: int | None, workers: int, params: dict[str, Any]) -> dict[str, Any]:
+    """Roll one checkpoint out on ``tasks`` (resumable, records in ``out/episodes.parquet``).
+    The protocol is each task's own, with params ``render`` (shared with the demonstrations) and
+    then ``section['protocol']`` applied on top."""
+    from pipeline.params import render_options
+
     # Imported after the store check: the stage fails before any simulator is built.
     from lada.policy import load_policy
     from lada.sim.rollout import evaluate
@@ -57,7 +61,8 @@ def run_evaluation(checkpoint: Path, tasks: list[Any], section: dict[str, Any], 
         run.log_fn({"episodes_done": done[0], "success": float(rec["success"])}, done[0])
 
     summary = evaluate(functools.partial(load_policy, str(checkpoint)), tasks,
-                       protocol=section.get("protocol") or None, workers=workers,
+                       protocol={**render_options(params), **(section.get("protocol") or {})} or None,
+                       workers=workers,
                        out_parquet=out / "episodes.parquet", inits=list(range(int(trials))) if trials else None,
                        video_dir=video_dir, videos_per_task=n_videos, progress=progress)
     if video_dir is not None and video_dir.exists():
@@ -100,7 +105,7 @@ def eval(  # noqa: A001 -- the stage is called `lada eval`
 
         chosen_tasks = [t for s in chosen for t in get_suite(s)
                         if task_ids is None or t.task_id in task_ids.get(s, [])]
-        summary = run_evaluation(checkpoint, chosen_tasks, section, out, run, n_trials, n_workers)
+        summary = run_evaluation(checkpoint, chosen_tasks, section, out, run, n_trials, n_workers, params)
         result = {"benchmark": benchmark, "variant": variant, "checkpoint": str(checkpoint),
                   **provenance(params), "suites": chosen, "tasks": task_ids,
                   "trials_per_task": n_trials, **summary}

@@ -55,7 +55,7 @@ def eval_generalization(
             for setting, instrs in settings.items():
                 summary = run_evaluation(ckpt, [by_instr[i] for i in instrs], section,
                                          out / variant / f"r{ratio}" / setting, run,
-                                         g.get("trials"), int(section.get("workers") or 1))
+                                         g.get("trials"), int(section.get("workers") or 1), params)
                 blocks[setting][str(ratio)] = summary["overall"]
         result = {"benchmark": "generalization", "variant": variant, **provenance(params),
                   "instructions": settings, "settings": blocks}
@@ -90,7 +90,7 @@ def mimicgen_multitask(
         for family, suite in families.items():
             ckpt = models / f"{variant}-single_{family}" / "model.pt"
             summary = run_evaluation(ckpt, get_suite(suite), section, out / variant / family, run,
-                                     section.get("trials"), int(section.get("workers") or 1))
+                                     section.get("trials"), int(section.get("workers") or 1), params)
             single[family] = summary["overall"]
         missing = [s for s in families.values() if s not in multi.get("per_suite", {})]
         if missing:
