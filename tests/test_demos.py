@@ -30,6 +30,34 @@ def test_config_validates():
         D.DemoConfig(image_encoding="webp")
 
 
+def test_frames_of_other_render_options_are_never_reused(tmp_path):
+    """A resumed run finds its frames by path; every pixel-changing option is part of that path."""
+    task = get_suite("Stack_D0")[0]
+    base = D.DemoConfig()
+    paths = {D.frames_path(tmp_path, task, 3, base)}
+    for change in ({"image_size": 96}, {"reflections": False}, {"shadows": False}, {"multisample": False},
+                   {"wrist": True}, {"frame_stride": 2}):
+        paths.add(D.frames_path(tmp_path, task, 3, D.DemoConfig(**change)))
+    assert len(paths) == 7
+    # options that do not change pixels share the frames
+    assert D.frames_path(tmp_path, task, 3, D.DemoConfig(workers=0, per_task=5)) == D.frames_path(tmp_path, task, 3, base)
+
+
+def test_resume_keeps_states_only_from_the_same_code_and_options(tmp_path):
+    cfg = D.DemoConfig()
+    kept = tmp_path / "states" / "t" / "000.npz"
+    kept.parent.mkdir(parents=True)
+    kept.write_bytes(b"x")
+    D._check_resume(tmp_path, cfg)                     # no fingerprint: unknown provenance, start over
+    assert not kept.exists()
+    kept.parent.mkdir(parents=True)
+    kept.write_bytes(b"x")
+    D._check_resume(tmp_path, cfg)                     # same code and options: resume
+    assert kept.exists()
+    D._check_resume(tmp_path, D.DemoConfig(seed=5))    # other recording seed: start over
+    assert not kept.exists() and (tmp_path / "states" / "fingerprint.json").exists()
+
+
 def test_cli_index_lists():
     from pipeline.stages.demos import _ids
 
@@ -54,6 +82,7 @@ def test_saved_states_render_into_rlds_exactly(tmp_path):
                 actions=np.stack(actions), scene=env.get_scene(), seed=np.int64(0), instruction=np.array(task.instruction))
     D._save_json(D.state_path(tmp_path, task, 1).with_suffix(".failed.json"), {"reason": "test"})
     cfg = D.DemoConfig(per_task=2, workers=0, image_encoding="png", frame_stride=2)
+    D._save_json(tmp_path / "states" / "fingerprint.json", D.recording_fingerprint(cfg))  # "recorded by this code"
     calls = []
     stats = D.generate("libero_object", tmp_path, cfg, [0], progress=lambda s, r: calls.append(s))
     assert calls == ["render"]                         # nothing to record: both episodes already accounted

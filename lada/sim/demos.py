@@ -79,8 +79,43 @@ def state_path(out: Path, task: TaskSpec, idx: int) -> Path:
     return out / "states" / task.name / f"{idx:03d}.npz"
 
 
-def frames_path(out: Path, task: TaskSpec, idx: int, size: int) -> Path:
-    return out / "frames" / str(size) / task.name / f"{idx:03d}.npz"
+def recording_fingerprint(cfg: DemoConfig) -> dict[str, Any]:
+    """What the recorded states depend on: the simulator and expert code (every source file of
+    ``lada.sim``), the simulator versions, and the recording options. Resuming reuses states only
+    when this is unchanged, so fixing an expert re-records instead of silently keeping old episodes."""
+    import hashlib
+
+    from lada.sim.libero import sim_versions
+
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for f in sorted(root.rglob("*.py")):
+        h.update(str(f.relative_to(root)).encode() + b"\0" + f.read_bytes() + b"\0")
+    return {"lada_sim_sources": h.hexdigest()[:16], "sim_versions": sim_versions(),
+            "seed": cfg.seed, "max_steps": cfg.max_steps}
+
+
+def _check_resume(out: Path, cfg: DemoConfig) -> None:
+    """Keep ``out``'s states and frames only if they were made by the same code and options."""
+    import shutil
+
+    mark = out / "states" / "fingerprint.json"
+    want = recording_fingerprint(cfg)
+    have = json.loads(mark.read_text()) if mark.exists() else None
+    if have != want and any(d.exists() for d in (out / "states", out / "frames")):
+        print(f"{out}: recorded with other code or options ({have} != {want}); recording again")
+        for d in (out / "states", out / "frames"):
+            shutil.rmtree(d, ignore_errors=True)
+    _save_json(mark, want)
+
+
+def frames_path(out: Path, task: TaskSpec, idx: int, cfg: DemoConfig) -> Path:
+    """Rendered frames of one recorded episode. The folder names every option that changes pixels
+    (size, reflections, shadows, multisampling, wrist, stride), so a resumed run never reuses frames
+    rendered with other options; the recorded states (no pixels) are shared by all of them."""
+    tag = (f"{cfg.image_size}px-refl{int(cfg.reflections)}-shadow{int(cfg.shadows)}-msaa{int(cfg.multisample)}"
+           f"-wrist{int(cfg.wrist)}-stride{cfg.frame_stride}")
+    return out / "frames" / tag / task.name / f"{idx:03d}.npz"
 
 
 # ----------------------------------------------------------------------------- per-process env cache
@@ -189,7 +224,7 @@ def _render_job(job: tuple[TaskSpec, int, DemoConfig, str]) -> tuple[str, int, b
         if fs:
             arrays[f"{key}_bytes"], arrays[f"{key}_offsets"] = _encode(np.stack(fs), cfg.image_encoding,
                                                                       cfg.jpeg_quality)
-    _save_npz(frames_path(Path(out), task, idx, cfg.image_size), **arrays)
+    _save_npz(frames_path(Path(out), task, idx, cfg), **arrays)
     return task.name, idx, True
 
 
@@ -225,11 +260,12 @@ def generate(suite: str, out: str | Path, cfg: DemoConfig = DemoConfig(), task_i
     tasks = [t for t in get_suite(suite) if task_ids is None or t.task_id in task_ids]
     if task_ids is not None and len(tasks) != len(set(task_ids)):
         raise ValueError(f"{suite}: task ids {task_ids} not all in the suite")
+    _check_resume(out, cfg)
     rec_jobs = [(t, i, cfg, str(out)) for t in tasks for i in range(cfg.per_task)
                 if not state_path(out, t, i).exists() and not state_path(out, t, i).with_suffix(".failed.json").exists()]
     _map(_record_job, rec_jobs, cfg.workers, progress, "record")
     ok = [(t, i) for t in tasks for i in range(cfg.per_task) if state_path(out, t, i).exists()]
-    ren_jobs = [(t, i, cfg, str(out)) for t, i in ok if not frames_path(out, t, i, cfg.image_size).exists()]
+    ren_jobs = [(t, i, cfg, str(out)) for t, i in ok if not frames_path(out, t, i, cfg).exists()]
     _map(_render_job, ren_jobs, cfg.workers, progress, "render")
     stats = write_rlds(suite, out, tasks, cfg)
     _save_json(out / "demos_stats.json", stats)
@@ -255,7 +291,7 @@ def write_rlds(suite: str, out: Path, tasks: list[TaskSpec], cfg: DemoConfig) ->
             if not sp.exists():
                 continue
             with np.load(sp, allow_pickle=False) as z, \
-                    np.load(frames_path(out, t, i, cfg.image_size), allow_pickle=False) as f:
+                    np.load(frames_path(out, t, i, cfg), allow_pickle=False) as f:
                 actions = z["actions"][:: cfg.frame_stride]
                 robot = z["robot_state"][:: cfg.frame_stride]
                 T = len(actions)
@@ -265,7 +301,7 @@ def write_rlds(suite: str, out: Path, tasks: list[TaskSpec], cfg: DemoConfig) ->
                 if robot.size:
                     obs["state"] = robot
                 if len(obs["image"]) != T:
-                    raise ValueError(f"{frames_path(out, t, i, cfg.image_size)}: {len(obs['image'])} frames "
+                    raise ValueError(f"{frames_path(out, t, i, cfg)}: {len(obs['image'])} frames "
                                      f"for {T} steps (rendered with another frame_stride?)")
             writer.write_episode({
                 "steps": {"observation": obs, "action": actions, "language_instruction": t.instruction,
