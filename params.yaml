@@ -41,11 +41,11 @@ demos:                           # `lada demos` per corpus: scripted experts, re
     libero_90: {tasks: "0-2", per_task: 2}
     Coffee_D0: {tasks: "0", per_task: 2}
     Coffee_D1: {tasks: "0", per_task: 2}
-    Stack_D0: {tasks: "0", per_task: 2}
+    Stack_D0: {tasks: "0", per_task: 4}
     Stack_D1: {tasks: "0", per_task: 2}
-    StackThree_D0: {tasks: "0", per_task: 2}
+    StackThree_D0: {tasks: "0", per_task: 4}
     StackThree_D1: {tasks: "0", per_task: 4}
-    Threading_D0: {tasks: "0", per_task: 2}
+    Threading_D0: {tasks: "0", per_task: 4}
     ThreePieceAssembly_D0: {tasks: "0", per_task: 2}
     ThreePieceAssembly_D1: {tasks: "0", per_task: 2}
 
@@ -145,10 +145,11 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
       steps: 50
       sources: {libero_goal: data/labelled/libero_goal}
       task_ratio: {"push the plate to the front of the stove": 1.0, "put the wine bottle on top of the cabinet": 1.0}
-    # multi-task study: single-task fine-tunes (the multi-task model is `mimicgen` above)
-    single_Stack: {chunk: 4, steps: 50, heldout_fraction: 0.5, sources: {Stack_D0: data/labelled/Stack_D0}}
-    single_StackThree: {chunk: 4, steps: 50, heldout_fraction: 0.5, sources: {StackThree_D0: data/labelled/StackThree_D0}}
-    single_Threading: {chunk: 4, steps: 50, heldout_fraction: 0.5, sources: {Threading_D0: data/labelled/Threading_D0}}
+    # multi-task study: single-task fine-tunes (the multi-task model is `mimicgen` above). The split
+    # is by a hash of the episode id; with these 4 demos per task, 0.25 leaves 1-2 held-out episodes
+    single_Stack: {chunk: 4, steps: 50, heldout_fraction: 0.25, sources: {Stack_D0: data/labelled/Stack_D0}}
+    single_StackThree: {chunk: 4, steps: 50, heldout_fraction: 0.25, sources: {StackThree_D0: data/labelled/StackThree_D0}}
+    single_Threading: {chunk: 4, steps: 50, heldout_fraction: 0.25, sources: {Threading_D0: data/labelled/Threading_D0}}
 
 # ---- evaluation (protocols of DESIGN.md; fewer tasks and trials in this profile) ------------------
 eval:
