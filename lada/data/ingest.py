@@ -22,7 +22,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from lada.data.frames import FRAMES_SCHEMA
+from lada.data.schema import FRAMES_SCHEMA
 from lada.data.oxe import ActionStats, EntryError, OxeEntry, check_schema, raw_action, to_canonical
 from lada.data.rlds import EpisodeError, RecordError, decode_image, open_dataset, read_episodes
 
