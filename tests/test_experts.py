@@ -49,30 +49,13 @@ def _solve(suite: str, task_id: int, init: int) -> tuple[bool, list[str]]:
 
 
 @pytest.mark.slow
-def test_drawer_open_solves_open_the_middle_drawer():
-    ok, kinds = _solve("libero_goal", 0, 0)
-    assert kinds == ["Drawer"] and ok
-
-
-@pytest.mark.slow
-def test_drawer_close_solves_close_the_top_drawer():
-    ok, kinds = _solve("libero_90", 0, 0)
-    assert kinds == ["Drawer"] and ok
-
-
-@pytest.mark.slow
-def test_knob_solves_turn_on_the_stove():
-    ok, kinds = _solve("libero_goal", 7, 0)
-    assert kinds == ["Knob"] and ok
-
-
-@pytest.mark.slow
-def test_closed_drawer_is_opened_before_putting_the_bowl_in():
-    ok, kinds = _solve("libero_goal", 3, 0)
-    assert kinds == ["Drawer", "PickPlace"] and ok
-
-
-@pytest.mark.slow
-def test_door_close_solves_close_the_microwave():
-    ok, kinds = _solve("libero_90", 33, 0)
-    assert kinds == ["DoorClose"] and ok
+@pytest.mark.parametrize("suite, task_id, skills", [
+    ("libero_goal", 0, ["Drawer"]),                  # open the middle drawer
+    ("libero_90", 0, ["Drawer"]),                    # close the top drawer
+    ("libero_goal", 7, ["Knob"]),                    # turn on the stove
+    ("libero_goal", 3, ["Drawer", "PickPlace"]),     # a closed drawer is opened before the bowl goes in
+    ("libero_90", 33, ["DoorClose"]),                # close the microwave
+], ids=["drawer_open", "drawer_close", "knob_on", "drawer_then_pick_place", "door_close"])
+def test_articulated_expert_composes_its_skills_and_solves(suite, task_id, skills):
+    ok, kinds = _solve(suite, task_id, 0)
+    assert kinds == skills and ok
