@@ -37,6 +37,28 @@ def collect(model: LadaModel, batches: Iterable[Mapping[str, object]], limit: in
     return {k: np.concatenate(v)[:limit] for k, v in out.items()}
 
 
+def embed_with_and_without(checkpoint: str, sources: Mapping[str, str], heldout_fraction: float, limit: int,
+                           seed: int = 0) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """:func:`collect` over the held-out frames of ``sources`` (name -> labelled frames dir), once
+    with a model of the checkpoint's architecture left at its random initialisation ("without
+    LaDA", seeded by ``seed``) and once with the pretrained checkpoint -> (without, with_lada)."""
+    import dataclasses
+
+    from lada.data.frames import PretrainDataset, collate
+    from lada.policy import build_model
+
+    trained, _, _ = build_model(checkpoint, "cpu")
+    torch.manual_seed(seed)
+    untrained = LadaModel(dataclasses.replace(trained.cfg, pretrained=None), trained.spec).eval()
+
+    def batches() -> Iterable[Mapping[str, object]]:
+        ds = PretrainDataset(dict(sources), None, trained.image_size, seed, split="heldout",
+                             heldout_fraction=heldout_fraction)
+        return torch.utils.data.DataLoader(ds, batch_size=64, collate_fn=collate)
+
+    return collect(untrained, batches(), limit), collect(trained, batches(), limit)
+
+
 def tsne_2d(x: np.ndarray, seed: int = 0, perplexity: float = 30.0) -> np.ndarray:
     """(N, E) -> (N, 2) t-SNE (scikit-learn), perplexity capped for small N."""
     from sklearn.manifold import TSNE

@@ -21,29 +21,14 @@ def embeddings(
     params: Optional[Path] = typer.Option(Path("params.yaml"), help="params file (heldout_fraction)"),
 ) -> None:
     """t-SNE of action embeddings with and without LaDA (paper's t-SNE figure)."""
-    import dataclasses
-
-    import torch
     import yaml
 
-    from lada.data.frames import PretrainDataset, collate
-    from lada.embeddings import collect, plot_tsne
-    from lada.model import LadaModel
-    from lada.policy import build_model
+    from lada.embeddings import embed_with_and_without, plot_tsne
 
     p = yaml.safe_load(params.read_text()) if params and params.is_file() else {}
     heldout = float((p.get("pretrain") or {}).get("heldout_fraction", 0.1))
-    trained, _, _ = build_model(checkpoint, "cpu")
-    torch.manual_seed(seed)
-    untrained = LadaModel(dataclasses.replace(trained.cfg, pretrained=None), trained.spec).eval()
-    sources = {f.name: str(f) for f in frames}
-
-    def batches():
-        ds = PretrainDataset(sources, None, trained.image_size, seed, split="heldout", heldout_fraction=heldout)
-        return torch.utils.data.DataLoader(ds, batch_size=64, collate_fn=collate)
-
-    without = collect(untrained, batches(), limit)
-    with_lada = collect(trained, batches(), limit)
+    without, with_lada = embed_with_and_without(str(checkpoint), {f.name: str(f) for f in frames}, heldout,
+                                                limit, seed)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.stem}.tmp{out.suffix}")
     scores = plot_tsne(without, with_lada, str(tmp), seed)
