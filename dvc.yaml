@@ -9,8 +9,17 @@ stages:
         lada demos --suite ${key} --tasks ${item.tasks} --per-task ${item.per_task}
         --workers ${demos.workers} --image-size ${demos.image_size} --frame-stride ${demos.frame_stride}
         --image-encoding ${demos.image_encoding} --out data/demos/${key}
-      deps:
-        - lada/sim
+      deps:                                # lada.sim.demos.recording_sources(): all but rollout.py
+        - lada/sim/__init__.py
+        - lada/sim/base.py
+        - lada/sim/demos.py
+        - lada/sim/experts.py
+        - lada/sim/experts_articulated.py
+        - lada/sim/experts_geom.py
+        - lada/sim/libero.py
+        - lada/sim/mimicgen
+        - lada/sim/render.py
+        - lada/sim/scene_env.py
         - lada/data/rlds.py
       params:
         - render
@@ -184,6 +193,7 @@ stages:
         - models/finetune/${item}-goal_r100
         - lada/sim
         - lada/policy.py
+        - pipeline/stages/studies.py
       params:
         - profile
         - render
@@ -206,6 +216,7 @@ stages:
         - reports/metrics/eval_mimicgen@${item}.json
         - lada/sim
         - lada/policy.py
+        - pipeline/stages/studies.py
       params:
         - profile
         - render

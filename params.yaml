@@ -16,7 +16,8 @@ primitives:                      # Π (lada.primitives.PrimitiveSpec)
   gripper_threshold: 0.5
 
 model:                           # lada.model.ModelConfig
-  clip_model: lada-tiny          # paper: ViT-L-14
+  clip_model: lada-tiny-rn       # paper: ViT-L-14. A 64-px CLIP ModifiedResNet: from random init it
+                                 # learns from ~6k frames in minutes; the tiny ViT (lada-tiny) did not
   pretrained: null               # paper: a local OpenCLIP checkpoint path
   hidden_dim: 512
   chunk: 8                       # overridden per benchmark (LIBERO 8, MimicGen 4)
@@ -88,22 +89,22 @@ pretrain:                        # lada.train.PretrainConfig; corpus = libero_90
     ThreePieceAssembly_D1: data/labelled/ThreePieceAssembly_D1
   heldout_fraction: 0.15
   batch_size: 32
-  steps: 120
+  steps: 200
   temperature: 0.07
   lam: 1.0
-  eval_every: 60
-  eval_batches: 4
-  checkpoint_every: 50
-  optim: {lr: 0.0003, warmup_steps: 15}
+  eval_every: 100
+  eval_batches: 8
+  checkpoint_every: 100
+  optim: {lr: 0.001, warmup_steps: 20}
 
 finetune:                        # lada.train.FinetuneConfig, one entry per fine-tuning benchmark
   heldout_fraction: 0.15
   batch_size: 32
-  steps: 80
-  eval_every: 40
+  steps: 300                     # from scratch at lr 1e-3, held-out L1 / mean-action L1: 0.68 after 400 steps
+  eval_every: 100
   eval_batches: 4
-  checkpoint_every: 40
-  optim: {lr: 0.0003, warmup_steps: 10}
+  checkpoint_every: 100
+  optim: {lr: 0.001, warmup_steps: 20}
   benchmarks:
     libero:                      # multi-task over the four LIBERO suites
       chunk: 8
@@ -155,7 +156,7 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
 eval:
   libero:
     suites: [libero_spatial, libero_object, libero_goal, libero_10]
-    tasks: {libero_spatial: [0, 1], libero_object: [0, 1], libero_goal: [1, 2], libero_10: [0, 1]}  # paper: all 10
+    tasks: {libero_spatial: [0], libero_object: [0], libero_goal: [1], libero_10: [0]}  # paper: all 10
     trials: 1                    # init states per task (paper: 50)
     workers: 2
     videos_per_task: 1

@@ -16,6 +16,11 @@ import torch.nn.functional as F
 PRIMITIVE_NAMES = ("translation", "rotation", "gripper")
 
 
+def at_least_fp32(x: torch.Tensor) -> torch.Tensor:
+    """bf16/fp16 (autocast) -> fp32 for the loss; fp32 and fp64 kept as they are."""
+    return x if x.dtype in (torch.float32, torch.float64) else x.float()
+
+
 def soft_info_nce(queries: torch.Tensor, keys: torch.Tensor, targets: torch.Tensor,
                   temperature: float) -> torch.Tensor:
     """Soft-label InfoNCE: cosine similarity / τ, row-wise log-softmax over the keys, targets
@@ -26,7 +31,7 @@ def soft_info_nce(queries: torch.Tensor, keys: torch.Tensor, targets: torch.Tens
     if targets.shape != (queries.shape[0], keys.shape[0]):
         raise ValueError(f"targets {tuple(targets.shape)} must be (N, M) = ({queries.shape[0]}, {keys.shape[0]})")
     logits = F.normalize(queries, dim=-1) @ F.normalize(keys, dim=-1).T / temperature   # (N, M)
-    logp = F.log_softmax(logits.float(), dim=1)
+    logp = F.log_softmax(at_least_fp32(logits), dim=1)
     t = targets.to(logp.dtype)
     t = t / t.sum(dim=1, keepdim=True).clamp_min(1e-12)
     return -(t * logp).sum(dim=1).mean()
@@ -49,7 +54,7 @@ def imitation_loss(logits: Mapping[str, torch.Tensor], targets: Mapping[str, tor
     missing = [n for n in PRIMITIVE_NAMES if n not in logits or n not in targets]
     if missing:
         raise KeyError(f"imitation_loss needs logits and targets for {missing}")
-    return sum(F.cross_entropy(logits[n].float(), targets[n].long()) for n in PRIMITIVE_NAMES) / len(PRIMITIVE_NAMES)
+    return sum(F.cross_entropy(at_least_fp32(logits[n]), targets[n].long()) for n in PRIMITIVE_NAMES) / len(PRIMITIVE_NAMES)
 
 
 class AdaptiveWeights:

@@ -7,8 +7,9 @@ action embedding A, the primitive heads of L_IL and the MLP action head of fine-
     heads(A) -> {translation (B, n_t), rotation (B, n_r), gripper (B, 2)}
     action_head(A) -> (B, K, 7)                           normalised canonical actions
 
-``clip_model`` is any OpenCLIP model name; ``lada-tiny`` is registered from
-``lada/model_configs/`` (a CPU-sized ViT + text transformer). ``pretrained`` is an OpenCLIP tag
+``clip_model`` is any OpenCLIP model name; ``lada-tiny-rn`` (the default profile's: a 64-px
+CLIP ModifiedResNet + 2-layer text transformer) and ``lada-tiny`` (a 96-px ViT) are registered
+from ``lada/model_configs/``. ``pretrained`` is an OpenCLIP tag
 or a local checkpoint path; nothing is downloaded unless a tag is asked for.
 """
 
@@ -33,14 +34,14 @@ OPENAI_STD = (0.26862954, 0.26130258, 0.27577711)
 def _open_clip():
     import open_clip
 
-    if "lada-tiny" not in open_clip.list_models():
+    if not {"lada-tiny", "lada-tiny-rn"} <= set(open_clip.list_models()):
         open_clip.add_model_config(_CONFIG_DIR)
     return open_clip
 
 
 @dataclass(frozen=True)
 class ModelConfig:
-    clip_model: str = "lada-tiny"
+    clip_model: str = "lada-tiny-rn"
     pretrained: str | None = None      # OpenCLIP tag or local checkpoint path
     hidden_dim: int = 512              # MLP adapter and action head width
     chunk: int = 8                     # K actions predicted per query
@@ -103,6 +104,7 @@ class LadaModel(nn.Module):
         self.register_buffer("_std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
         e = self.embed_dim = int(clip.text_projection.shape[1] if isinstance(clip.text_projection, torch.Tensor)
                                  else clip.text_projection.out_features)
+        self.image_norm = nn.BatchNorm1d(e, affine=False)   # see fuse()
         self.film = FiLM(e, e)
         self.adapter = mlp(e, cfg.hidden_dim, e)
         self.heads = nn.ModuleDict({n: nn.Linear(e, k) for n, k in spec.sizes().items()})
@@ -121,7 +123,7 @@ class LadaModel(nn.Module):
         """uint8 (B, H, W, 3) -> float (B, 3, S, S), resized and CLIP-normalised."""
         if images.dtype != torch.uint8 or images.ndim != 4 or images.shape[-1] != 3:
             raise ValueError(f"images must be uint8 (B, H, W, 3), got {images.dtype} {tuple(images.shape)}")
-        x = images.permute(0, 3, 1, 2).float().div_(255.0)
+        x = images.permute(0, 3, 1, 2).to(self._mean.dtype).div_(255.0)   # the model's dtype
         if x.shape[-2:] != (self.image_size, self.image_size):
             x = F.interpolate(x, size=(self.image_size, self.image_size), mode="bilinear",
                               antialias=True, align_corners=False)
@@ -146,16 +148,19 @@ class LadaModel(nn.Module):
         return self.encode_text(self.tokenize(list(uniq)))[index]
 
     def fuse(self, v: torch.Tensor, l: torch.Tensor) -> torch.Tensor:
-        """FiLM on CLIP features rescaled to unit RMS per component -> (B, E).
+        """FiLM of the standardised image feature by the instruction feature -> (B, E).
 
-        CLIP features have an arbitrary scale, so they are L2-normalised; they are then multiplied
-        by sqrt(E) so that each component is O(1), the scale the adapter's default-initialised
-        Linear layers expect. At unit L2 norm the components are O(1/sqrt(E)), the adapter's biases
-        dominate its output and every sample maps to nearly the same embedding (measured on the
-        tiny model: mean pairwise cosine 0.999 at initialisation), which stalls both InfoNCE paths
-        at ln(B)."""
-        scale = v.shape[-1] ** 0.5
-        return self.film(F.normalize(v, dim=-1) * scale, F.normalize(l, dim=-1) * scale)
+        Frames of one scene differ in a few patches (the arm), so the image features of a randomly
+        initialised tower are one large shared component plus small per-frame differences
+        (measured on the tiny towers: across-batch std 0.014 against mean |v| 0.28; mean pairwise
+        cosine 0.996). L2 normalisation keeps that ratio and the adapter sees nearly the same input
+        for every frame: on the default data the fine-tuned L1 then stayed at the constant-median
+        level (0.90x the mean-action error) for 600 steps with a ViT, a ModifiedResNet or a plain
+        CNN tower alike. ``image_norm`` (BatchNorm without affine: running statistics at eval)
+        removes the shared component and scales the differences to unit variance. The
+        instruction feature is L2-normalised and scaled by sqrt(E) so its components are O(1),
+        the scale the FiLM and adapter Linear layers are initialised for."""
+        return self.film(self.image_norm(v), F.normalize(l, dim=-1) * l.shape[-1] ** 0.5)
 
     def action_embedding(self, pixels: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
         """A = MLP(FiLM(f_v(V), f_l(L))): (B, 3, S, S), (B, L) -> (B, E), not normalised."""

@@ -18,6 +18,10 @@ RUNNER = textwrap.dedent("""
     import json, os, sys
     import torch
     torch.set_num_threads(1)
+    # float64: the comparison is of the algorithm, not of rounding. The default tower's BatchNorms
+    # (over 4 images a rank) make float32 gradients on these smooth fixture images differ from the
+    # float64 ones by 0.5-2 % in the stem, even in one process, so float32 runs cannot agree to 1e-4.
+    torch.set_default_dtype(torch.float64)
     sys.path.insert(0, {tests!r})
     from train_fixtures import PretrainItems
     from lada.train import PretrainConfig, pretrain
@@ -54,8 +58,8 @@ def test_two_gloo_ranks_match_one_process(tmp_path, variant):
     for key in ("L_a", "L_m", "L_IL", "loss", "w_IL"):
         a, b = _curve(tmp_path / "one", key), _curve(tmp_path / "two", key)
         assert len(a) == len(b) == 4, key
-        assert all(abs(x - y) <= 1e-4 * max(1.0, abs(x)) for x, y in zip(a, b)), (key, a, b)
+        assert all(abs(x - y) <= 1e-6 * max(1.0, abs(x)) for x, y in zip(a, b)), (key, a, b)
     # the curve moved (training happened), so matching it is not vacuous
     assert _curve(tmp_path / "one", "L_IL")[0] != _curve(tmp_path / "one", "L_IL")[-1]
     g1, g2 = _curve(tmp_path / "one", "grad_norm"), _curve(tmp_path / "two", "grad_norm")
-    assert all(abs(x - y) <= 1e-3 * max(1.0, x) for x, y in zip(g1, g2)), (g1, g2)
+    assert all(abs(x - y) <= 1e-6 * max(1.0, x) for x, y in zip(g1, g2)), (g1, g2)

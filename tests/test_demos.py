@@ -58,6 +58,24 @@ def test_resume_keeps_states_only_from_the_same_code_and_options(tmp_path):
     assert not kept.exists() and (tmp_path / "states" / "fingerprint.json").exists()
 
 
+def test_dvc_demos_deps_are_exactly_the_recording_sources():
+    """`demos@*` re-run when, and only when, a module a recording uses changes: the dvc.yaml deps
+    under lada/sim cover the same .py files as the resume fingerprint, and not the evaluator."""
+    from pathlib import Path
+
+    import yaml
+
+    root = Path(__file__).resolve().parents[1]
+    deps = yaml.safe_load((root / "dvc.yaml").read_text())["stages"]["demos"]["do"]["deps"]
+    covered = set()
+    for d in deps:
+        path = root / d
+        if d.startswith("lada/sim"):
+            covered |= set(path.rglob("*.py")) if path.is_dir() else {path}
+    assert covered == {f.resolve() for f in D.recording_sources()}
+    assert not any(f.name == "rollout.py" for f in covered)
+
+
 def test_cli_index_lists():
     from pipeline.stages.demos import _ids
 

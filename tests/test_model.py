@@ -39,15 +39,23 @@ def test_full_objective_reaches_every_trainable_parameter():
     torch.manual_seed(0)
     m = LadaModel(ModelConfig(chunk=2))
     images, instr, p, desc = _batch(m, n=6, seed=1)
-    A = m.action_embedding(m.preprocess(images), m.tokenize(instr))
-    P = m.encode_descriptions(desc)
     ids = {k: torch.as_tensor(v, dtype=torch.long) for k, v in p._asdict().items()}
     S = soft_label_matrix(ids["translation"], ids["rotation"], ids["gripper"], weights=(1, 1, 1))
-    cl = dual_path_contrastive(A, P, S, temperature=0.07, lam=1.0)["L_CL"]
-    il = imitation_loss(m.primitive_logits(A), ids)
-    w_il, w_cl = AdaptiveWeights(10).update(il.item(), cl.item())
-    ft = (m.predict_actions(A) ** 2).mean()        # the action head joins in fine-tuning
-    (w_cl * cl + w_il * il + ft).backward()
+    weights = AdaptiveWeights(10)
+    opt = torch.optim.SGD(m.parameters(), lr=0.1)
+    # Two steps: ModifiedResNet zero-initialises the last BatchNorm scale of every residual branch
+    # (so each block starts as the identity), which leaves the branch's other weights without
+    # gradient until one step has moved that scale off zero.
+    for _ in range(2):
+        opt.zero_grad()
+        A = m.action_embedding(m.preprocess(images), m.tokenize(instr))
+        P = m.encode_descriptions(desc)
+        cl = dual_path_contrastive(A, P, S, temperature=0.07, lam=1.0)["L_CL"]
+        il = imitation_loss(m.primitive_logits(A), ids)
+        w_il, w_cl = weights.update(il.item(), cl.item())
+        ft = (m.predict_actions(A) ** 2).mean()        # the action head joins in fine-tuning
+        (w_cl * cl + w_il * il + ft).backward()
+        opt.step()
     missing = [n for n, q in m.named_parameters() if q.requires_grad and (q.grad is None or not q.grad.abs().sum() > 0)]
     # the text encoder's logit_scale is not used by LaDA's objective (τ is a fixed hyper-parameter)
     assert [n for n in missing if n != "clip.logit_scale"] == []
@@ -61,3 +69,20 @@ def test_freeze_options():
     assert 0 < c["trainable"] < c["total"]
     with pytest.raises(ValueError, match="freeze"):
         ModelConfig(freeze="half")
+
+
+def test_fuse_standardises_image_features_that_share_one_large_component(tiny_model):
+    """Frames of one scene give image features = a shared component + small differences; the
+    fused input must carry the differences at unit scale (else every frame looks the same)."""
+    m = tiny_model.train()
+    g = torch.Generator().manual_seed(0)
+    shared = 10 * torch.randn(1, m.embed_dim, generator=g)
+    v = shared + 0.01 * torch.randn(64, m.embed_dim, generator=g)        # cos(v_i, v_j) ~ 1
+    l = torch.randn(1, m.embed_dim, generator=g).expand(64, -1)
+    fused = m.fuse(v, l)                                                  # FiLM starts as identity
+    assert fused.std(0).mean().item() == pytest.approx(1.0, abs=0.05)
+    assert fused.mean(0).abs().max().item() < 1e-3
+    # at eval the running statistics are used: a batch of one frame works (the policy's case)
+    m.eval()
+    assert m.fuse(v[:1], l[:1]).shape == (1, m.embed_dim)
+    m.train()

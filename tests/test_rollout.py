@@ -17,7 +17,8 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from lada.sim.base import get_suite  # noqa: E402
-from lada.sim.rollout import ConstantPolicy, evaluate, read_records, wilson_interval  # noqa: E402
+from lada.sim.rollout import (ConstantPolicy, EvalRequest, evaluate, evaluate_all, read_records,  # noqa: E402
+                              wilson_interval)
 
 SHORT = {"max_steps": 8, "num_wait_steps": 2}
 
@@ -38,6 +39,28 @@ class RaisingPolicy:
 
     def __call__(self):
         return self
+
+
+def test_evaluate_all_runs_several_policies_through_one_pool_into_their_own_files(tmp_path):
+    """Two 'checkpoints' (a policy that times out and one that raises) share one pool of two
+    workers; each keeps its own records, summary and progress name, and a re-run is a no-op."""
+    tasks = get_suite("libero_object")[:2]
+    reqs = [EvalRequest("a", ConstantPolicy(), tasks, tmp_path / "a" / "e.parquet", [0, 1]),
+            EvalRequest("b", RaisingPolicy(), tasks[:1], tmp_path / "b" / "e.parquet", [0])]
+    seen = []
+    out = evaluate_all(reqs, SHORT, workers=2, progress=lambda name, rec: seen.append(name))
+    assert sorted(seen) == ["a"] * 4 + ["b"]
+    assert out["a"]["overall"]["episodes"] == 4 and out["b"]["overall"]["episodes"] == 1
+    a = read_records(tmp_path / "a" / "e.parquet")
+    b = read_records(tmp_path / "b" / "e.parquet")
+    assert sorted((r["task_id"], r["init_index"]) for r in a) == [(0, 0), (0, 1), (1, 0), (1, 1)]
+    assert all(r["failure_reason"] == "timeout" and r["steps"] == 8 for r in a)
+    assert len(b) == 1 and b[0]["failure_reason"].startswith("policy error: RuntimeError: boom")
+    seen.clear()
+    evaluate_all(reqs, SHORT, workers=2, progress=lambda name, rec: seen.append(name))
+    assert seen == []
+    with pytest.raises(ValueError, match="unique"):
+        evaluate_all(reqs[:1] * 2, SHORT, workers=0)
 
 
 def test_resume_skips_recorded_episodes_and_keeps_one_record_each(tmp_path):

@@ -35,16 +35,25 @@ def test_one_step_of_each_variant_reaches_every_trainable_parameter(variant):
     obj = PretrainObjective(LadaModel(cfg.model, cfg.spec()), cfg)
     ds = PretrainItems(8)
     batch = _collate([ds[i] for i in range(8)], motion=variant == "clip_rt")
-    terms = obj(augment(batch["image"], cfg.augment, torch.Generator().manual_seed(0)), batch)
-    expected = {"L_CL"} if variant == "clip_rt" else {"L_a", "L_m", "L_CL", "L_IL"}
-    assert set(terms) == expected
-    w_il, w_cl = LossWeighting(cfg)(float(terms["L_IL"].item()) if "L_IL" in terms else 0.0, terms["L_CL"].item())
-    if variant == "no_aw":
-        assert (w_il, w_cl) == (0.5, 0.5)
-    elif variant != "clip_rt":
-        assert math.isclose(w_il, terms["L_IL"].item() / (terms["L_IL"].item() + terms["L_CL"].item()), rel_tol=1e-6)
-    total = w_cl * terms["L_CL"] + (w_il * terms["L_IL"] if "L_IL" in terms else 0)
-    total.backward()
+    images = augment(batch["image"], cfg.augment, torch.Generator().manual_seed(0))
+    opt = torch.optim.SGD([p for p in obj.parameters() if p.requires_grad], lr=0.1)
+    # Two steps: the ModifiedResNet tower zero-initialises the last BatchNorm scale of each
+    # residual branch, so the branch's other weights get gradient from the second step on.
+    for _ in range(2):
+        opt.zero_grad()
+        terms = obj(images, batch)
+        expected = {"L_CL"} if variant == "clip_rt" else {"L_a", "L_m", "L_CL", "L_IL"}
+        assert set(terms) == expected
+        weighting = LossWeighting(cfg)
+        w_il, w_cl = weighting(float(terms["L_IL"].item()) if "L_IL" in terms else 0.0, terms["L_CL"].item())
+        if variant == "no_aw":
+            assert (w_il, w_cl) == (0.5, 0.5)
+        elif variant != "clip_rt":
+            assert math.isclose(w_il, terms["L_IL"].item() / (terms["L_IL"].item() + terms["L_CL"].item()),
+                                rel_tol=1e-6)
+        total = w_cl * terms["L_CL"] + (w_il * terms["L_IL"] if "L_IL" in terms else 0)
+        total.backward()
+        opt.step()
     trainable = [(n, p) for n, p in obj.named_parameters() if p.requires_grad]
     assert len(trainable) > 20
     no_grad = [n for n, p in trainable if p.grad is None or not p.grad.abs().sum() > 0]

@@ -79,9 +79,20 @@ def state_path(out: Path, task: TaskSpec, idx: int) -> Path:
     return out / "states" / task.name / f"{idx:03d}.npz"
 
 
+EVALUATION_ONLY = ("rollout.py",)     # lada.sim modules no recording runs (the policy evaluator)
+
+
+def recording_sources() -> list[Path]:
+    """The source files a recording depends on: every ``lada.sim`` module but the evaluator's.
+    ``dvc.yaml`` lists the same files as the ``demos`` deps (a test checks they agree), so an
+    evaluator change neither re-records the demonstrations nor invalidates their resume state."""
+    root = Path(__file__).resolve().parent
+    return [f for f in sorted(root.rglob("*.py")) if f.relative_to(root).as_posix() not in EVALUATION_ONLY]
+
+
 def recording_fingerprint(cfg: DemoConfig) -> dict[str, Any]:
-    """What the recorded states depend on: the simulator and expert code (every source file of
-    ``lada.sim``), the simulator versions, and the recording options. Resuming reuses states only
+    """What the recorded states depend on: the simulator and expert code (:func:`recording_sources`),
+    the simulator versions, and the recording options. Resuming reuses states only
     when this is unchanged, so fixing an expert re-records instead of silently keeping old episodes."""
     import hashlib
 
@@ -89,7 +100,7 @@ def recording_fingerprint(cfg: DemoConfig) -> dict[str, Any]:
 
     root = Path(__file__).resolve().parent
     h = hashlib.sha256()
-    for f in sorted(root.rglob("*.py")):
+    for f in recording_sources():
         h.update(str(f.relative_to(root)).encode() + b"\0" + f.read_bytes() + b"\0")
     return {"lada_sim_sources": h.hexdigest()[:16], "sim_versions": sim_versions(),
             "seed": cfg.seed, "max_steps": cfg.max_steps}

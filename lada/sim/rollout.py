@@ -4,6 +4,7 @@ Every finished episode is written at once as its own small Parquet part file
 (``<out>.parts/<suite>__<task_id>__<init>__<seed>.parquet``, tmp + ``os.replace``), so a killed run
 loses at most the episodes in flight; a rerun skips every recorded episode, and at the end all
 records are merged (de-duplicated on the episode key) into ``out_parquet``, again atomically.
+:func:`evaluate_all` runs several policies (checkpoints) through one pool.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import random
 import sys
 import time
 import traceback
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -216,7 +217,7 @@ def _episode_with_retry(cache: _EnvCache, policy: Policy, task: TaskSpec, init_i
 
 def _do_job(cache: _EnvCache, policy: Policy | None, policy_error: str, job: tuple, parts: Path,
             video_dir: str | None) -> dict[str, Any]:
-    task, init_index, proto, want_video = job
+    _, task, init_index, proto, want_video = job
     if policy is None:
         rec = {"suite": task.suite, "task_id": task.task_id, "task": task.name, "init_index": int(init_index),
                "seed": int(proto.seed), "success": False, "steps": 0, "seconds": 0.0,
@@ -228,6 +229,20 @@ def _do_job(cache: _EnvCache, policy: Policy | None, policy_error: str, job: tup
         _save_video(Path(video_dir), task, init_index, frames, rec["success"])
     _write_records(_part_path(parts, rec), [rec])
     return rec
+
+
+class _Policies:
+    """The policies of one process, each built on first use from its request's factory (a worker
+    of a batched evaluation may serve several checkpoints)."""
+
+    def __init__(self, factories: dict[str, Callable[[], Policy]]) -> None:
+        self.factories = factories
+        self.built: dict[str, tuple[Policy | None, str]] = {}
+
+    def get(self, name: str) -> tuple[Policy | None, str]:
+        if name not in self.built:
+            self.built[name] = _build_policy(self.factories[name])
+        return self.built[name]
 
 
 def _build_policy(policy_factory: Callable[[], Policy]) -> tuple[Policy | None, str]:
@@ -251,24 +266,46 @@ def _split_threads(threads: int) -> None:
         torch.set_num_threads(threads)
 
 
-def _worker(wid: int, policy_factory: Callable[[], Policy], jobs: Any, results: Any, parts: str,
-            video_dir: str | None, threads: int = 1) -> None:
+def _worker(wid: int, factories: dict[str, Callable[[], Policy]], jobs: Any, results: Any,
+            parts: dict[str, str], video_dirs: dict[str, str | None], threads: int = 1) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
     _split_threads(threads)
-    policy, perr = _build_policy(policy_factory)
+    policies = _Policies(factories)
     cache = _EnvCache()
     while True:
         job = jobs.get()
         if job is None:
             break
-        results.put(("start", wid, (job[0].suite, job[0].task_id, job[1], job[2].seed)))
+        name = job[0]
+        results.put(("start", wid, _job_key(job)))
         try:
-            rec = _do_job(cache, policy, perr, job, Path(parts), video_dir)
+            policy, perr = policies.get(name)
+            rec = _do_job(cache, policy, perr, job, Path(parts[name]), video_dirs[name])
         except Exception:
             results.put(("error", wid, traceback.format_exc()))
             continue
-        results.put(("done", wid, rec))
+        results.put(("done", wid, (name, rec)))
     cache.drop()
+
+
+def _job_key(job: tuple) -> tuple:
+    name, task, init_index, proto, _ = job
+    return (name, task.suite, task.task_id, init_index, proto.seed)
+
+
+@dataclass(frozen=True)
+class EvalRequest:
+    """One policy on its tasks: the unit that :func:`evaluate_all` batches into one worker pool.
+
+    ``policy_factory``: picklable zero-argument callable building the policy in a worker.
+    ``inits``: init indices per task (default all). Records go to ``out_parquet`` (resumable)."""
+
+    name: str
+    policy_factory: Callable[[], Policy]
+    tasks: list[TaskSpec]
+    out_parquet: str | Path
+    inits: list[int] | None = None
+    video_dir: str | Path | None = None
 
 
 def evaluate(policy_factory: Callable[[], Policy], tasks: list[TaskSpec],
@@ -284,44 +321,76 @@ def evaluate(policy_factory: Callable[[], Policy], tasks: list[TaskSpec],
     applied to each task's protocol. ``workers=0`` runs in this process (no spawn; for tests and
     debugging). ``inits``: init indices per task (default all). ``progress`` is called with each new record.
     """
+    request = EvalRequest("policy", policy_factory, tasks, out_parquet, inits, video_dir)
+    on_record = (lambda name, rec: progress(rec)) if progress else None
+    return evaluate_all([request], protocol, workers, videos_per_task, on_record, worker_timeout_s)["policy"]
+
+
+def evaluate_all(requests: list[EvalRequest], protocol: EvalProtocol | dict | None = None, workers: int = 1,
+                 videos_per_task: int = 0, progress: Callable[[str, dict[str, Any]], None] | None = None,
+                 worker_timeout_s: float = 3600.0) -> dict[str, dict[str, Any]]:
+    """:func:`evaluate` for several policies at once, through ONE pool of ``workers`` processes.
+
+    A study that rolls out many checkpoints on a few episodes each (the generalization study: one
+    checkpoint per data ratio) would otherwise pay a pool start-up, a policy load and an env build
+    per checkpoint and leave workers idle when a checkpoint has fewer episodes than workers. Jobs
+    are ordered by task, so a worker keeps its env across checkpoints. Returns name -> summary;
+    ``progress(name, record)`` is called with each new record.
+    """
     if workers < 0:
         raise ValueError(f"workers must be >= 0, got {workers}")
-    out = Path(out_parquet)
-    parts = Path(str(out) + ".parts")
-    parts.mkdir(parents=True, exist_ok=True)
-    done = {tuple(r[k] for k in KEY) for r in read_records(out)}
+    names = [r.name for r in requests]
+    if len(set(names)) != len(names):
+        raise ValueError(f"evaluation request names must be unique, got {names}")
     jobs: list[tuple] = []
-    for task in tasks:
-        proto = _protocol_for(task, protocol)
-        idx = list(range(task.num_inits)) if inits is None else list(inits)
-        bad = [i for i in idx if not 0 <= i < task.num_inits]
-        if bad:
-            raise IndexError(f"{task.suite} task {task.task_id}: init indices {bad} outside [0, {task.num_inits})")
-        for rank, i in enumerate(idx):
-            if (task.suite, task.task_id, i, proto.seed) not in done:
-                jobs.append((task, i, proto, bool(video_dir) and rank < videos_per_task))
-    vdir = str(video_dir) if video_dir else None
+    parts: dict[str, str] = {}
+    for req in requests:
+        out = Path(req.out_parquet)
+        part_dir = Path(str(out) + ".parts")
+        part_dir.mkdir(parents=True, exist_ok=True)
+        parts[req.name] = str(part_dir)
+        done = {tuple(r[k] for k in KEY) for r in read_records(out)}
+        for task in req.tasks:
+            proto = _protocol_for(task, protocol)
+            idx = list(range(task.num_inits)) if req.inits is None else list(req.inits)
+            bad = [i for i in idx if not 0 <= i < task.num_inits]
+            if bad:
+                raise IndexError(f"{task.suite} task {task.task_id}: init indices {bad} outside [0, {task.num_inits})")
+            for rank, i in enumerate(idx):
+                if (task.suite, task.task_id, i, proto.seed) not in done:
+                    jobs.append((req.name, task, i, proto, bool(req.video_dir) and rank < videos_per_task))
+    jobs.sort(key=lambda j: (j[1].suite, j[1].task_id, names.index(j[0]), j[2]))   # stable per task
+    factories = {r.name: r.policy_factory for r in requests}
+    vdirs = {r.name: (str(r.video_dir) if r.video_dir else None) for r in requests}
     if jobs and workers == 0:
-        policy, perr = _build_policy(policy_factory)
+        policies = _Policies(factories)
         for job in jobs:
-            rec = _do_job(_LOCAL_CACHE, policy, perr, job, parts, vdir)
+            policy, perr = policies.get(job[0])
+            rec = _do_job(_LOCAL_CACHE, policy, perr, job, Path(parts[job[0]]), vdirs[job[0]])
             if progress:
-                progress(rec)
+                progress(job[0], rec)
     elif jobs:
-        _run_pool(policy_factory, jobs, min(workers, len(jobs)), parts, vdir, progress, worker_timeout_s)
+        _run_pool(factories, jobs, min(workers, len(jobs)), parts, vdirs, progress, worker_timeout_s)
+    return {req.name: _merge(req, protocol) for req in requests}
+
+
+def _merge(req: EvalRequest, protocol: EvalProtocol | dict | None) -> dict[str, Any]:
+    """Merge a request's part files into its one Parquet file (atomically), then summarise."""
+    out = Path(req.out_parquet)
     all_records = sorted(read_records(out), key=lambda r: tuple(r[k] for k in KEY))
     _write_records(out, all_records)          # merge parts into the one file, then drop the parts
-    for f in parts.glob("*.parquet"):
+    for f in Path(str(out) + ".parts").glob("*.parquet"):
         f.unlink()
+    inits = req.inits
     wanted = {(t.suite, t.task_id, i, _protocol_for(t, protocol).seed)
-              for t in tasks for i in (range(t.num_inits) if inits is None else inits)}
+              for t in req.tasks for i in (range(t.num_inits) if inits is None else inits)}
     records = [r for r in all_records if tuple(r[k] for k in KEY) in wanted]
-    return summarize(records, protocol={t.suite: asdict(_protocol_for(t, protocol)) for t in tasks})
+    return summarize(records, protocol={t.suite: asdict(_protocol_for(t, protocol)) for t in req.tasks})
 
 
-def _run_pool(policy_factory: Callable[[], Policy], jobs: list[tuple], workers: int, parts: Path,
-              video_dir: str | None, progress: Callable[[dict[str, Any]], None] | None,
-              worker_timeout_s: float) -> None:
+def _run_pool(factories: dict[str, Callable[[], Policy]], jobs: list[tuple], workers: int,
+              parts: dict[str, str], video_dirs: dict[str, str | None],
+              progress: Callable[[str, dict[str, Any]], None] | None, worker_timeout_s: float) -> None:
     # 'spawn': MuJoCo/EGL contexts and torch threads do not survive fork safely.
     ctx = mp.get_context("spawn")
     jq, rq = ctx.Queue(), ctx.Queue()
@@ -329,13 +398,13 @@ def _run_pool(policy_factory: Callable[[], Policy], jobs: list[tuple], workers: 
         jq.put(job)
     procs: dict[int, Any] = {}
     inflight: dict[int, tuple] = {}
-    by_key = {(j[0].suite, j[0].task_id, j[1], j[2].seed): j for j in jobs}
+    by_key = {_job_key(j): j for j in jobs}
     next_id = 0
     threads = max(1, (os.cpu_count() or 1) // workers)
 
     def spawn() -> None:
         nonlocal next_id
-        p = ctx.Process(target=_worker, args=(next_id, policy_factory, jq, rq, str(parts), video_dir, threads),
+        p = ctx.Process(target=_worker, args=(next_id, factories, jq, rq, parts, video_dirs, threads),
                         daemon=True)
         p.start()
         procs[next_id] = p
@@ -357,14 +426,14 @@ def _run_pool(policy_factory: Callable[[], Policy], jobs: list[tuple], workers: 
                 del procs[dead]
                 key = inflight.pop(dead, None)
                 if key is not None:
-                    task, i, proto, _ = by_key[key]
+                    name, task, i, proto, _ = by_key[key]
                     rec = {"suite": task.suite, "task_id": task.task_id, "task": task.name,
                            "init_index": int(i), "seed": int(proto.seed), "success": False, "steps": 0,
                            "seconds": 0.0, "failure_reason": f"worker died (exit code {p.exitcode})"}
-                    _write_records(_part_path(parts, rec), [rec])
+                    _write_records(_part_path(Path(parts[name]), rec), [rec])
                     remaining -= 1
                     if progress:
-                        progress(rec)
+                        progress(name, rec)
                 if remaining > len(inflight):
                     spawn()
             if kind is None:
@@ -378,7 +447,7 @@ def _run_pool(policy_factory: Callable[[], Policy], jobs: list[tuple], workers: 
                 inflight.pop(wid, None)
                 remaining -= 1
                 if progress:
-                    progress(payload)
+                    progress(*payload)
             else:  # an error outside the episode (e.g. writing the record): fatal, with the worker's traceback
                 raise RuntimeError(f"evaluation worker {wid} failed:\n{payload}")
     finally:

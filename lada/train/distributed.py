@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import torch
 import torch.distributed as dist
+import torch.nn as nn
 
 
 @dataclass(frozen=True)
@@ -111,6 +112,68 @@ def sum_over_ranks(x: torch.Tensor) -> torch.Tensor:
     y = x.detach().clone()
     dist.all_reduce(y, op=dist.ReduceOp.SUM)
     return y
+
+
+class _SumOverRanks(torch.autograd.Function):
+    """all_reduce(SUM) forward and backward: the differentiable sum of per-rank statistics."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:   # type: ignore[override]
+        y = x.contiguous().clone()
+        dist.all_reduce(y, op=dist.ReduceOp.SUM)
+        return y
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        g = g.contiguous().clone()
+        dist.all_reduce(g, op=dist.ReduceOp.SUM)
+        return g
+
+
+class GlobalBatchNorm(nn.modules.batchnorm._BatchNorm):
+    """BatchNorm whose training statistics are those of the global batch (all ranks), on any
+    backend: ``nn.SyncBatchNorm`` refuses CPU tensors, and the gloo runs (and their test against
+    one process) need the same normalisation as one process over the global batch. The backward
+    of the all_reduce sums every rank's gradient of the statistics, which with DDP's gradient
+    averaging gives the single-process gradient (as :func:`gather_with_grad` does for rows).
+    Eval mode, or a single process, is plain BatchNorm on the running statistics."""
+
+    def _check_input_dim(self, x: torch.Tensor) -> None:
+        if x.dim() < 2:
+            raise ValueError(f"expected at least 2D input (N, C, ...), got {x.dim()}D")
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not (self.training and _active()):
+            return super().forward(x)
+        self._check_input_dim(x)
+        c, dims = x.shape[1], [0, *range(2, x.dim())]
+        shape = (1, c) + (1,) * (x.dim() - 2)
+        # Two passes (mean, then squared deviations), not E[x²] - E[x]²: features with a large
+        # shared component (what image_norm exists for) lose every digit to cancellation.
+        tot = _SumOverRanks.apply(torch.cat([x.sum(dims), x.new_full((1,), x.numel() / c)]))
+        n = tot[-1]
+        mean = tot[:c] / n
+        centred = x - mean.view(shape)
+        var = _SumOverRanks.apply((centred * centred).sum(dims)) / n
+        if self.track_running_stats and self.running_mean is not None:
+            with torch.no_grad():
+                self.num_batches_tracked += 1
+                m = self.momentum if self.momentum is not None else 1.0 / float(self.num_batches_tracked)
+                self.running_mean.mul_(1 - m).add_(m * mean.detach())
+                self.running_var.mul_(1 - m).add_(m * var.detach() * n / (n - 1).clamp_min(1.0))
+        y = centred * torch.rsqrt(var.view(shape) + self.eps)
+        if self.affine:
+            y = y * self.weight.view(shape) + self.bias.view(shape)
+        return y
+
+
+def sync_batchnorm(module: nn.Module) -> nn.Module:
+    """Make every BatchNorm of ``module`` a :class:`GlobalBatchNorm`, in place (same parameters
+    and buffers, so an optimizer built before keeps working). Call it before wrapping in DDP."""
+    for m in module.modules():
+        if isinstance(m, nn.modules.batchnorm._BatchNorm) and not isinstance(m, nn.SyncBatchNorm):
+            m.__class__ = GlobalBatchNorm
+    return module
 
 
 def barrier() -> None:

@@ -19,6 +19,7 @@ import torch
 import torch.nn as nn
 
 from lada.train import checkpoint as C
+from lada.losses import at_least_fp32
 from lada.train import distributed as D
 from lada.train.augment import augment, center_crop
 from lada.train.config import FinetuneConfig, diff_keys
@@ -100,7 +101,7 @@ def evaluate(objective: FinetuneObjective, data: Any, cfg: FinetuneConfig, norm:
     crop = cfg.augment.crop_scale if cfg.augment.enabled else 1.0
     class_text = objective.model.encode_descriptions(objective.phrases) if motion else None
     for batch in eval_batches(data, batch_size, cfg.eval_batches, functools.partial(_collate, norm=norm, motion=motion)):
-        A = objective.embed(center_crop(batch["image"], crop).to(dev), batch["instruction"]).float()
+        A = at_least_fp32(objective.embed(center_crop(batch["image"], crop).to(dev), batch["instruction"]))
         target, mask = batch["target"], batch["mask"]
         if motion:
             from lada.baselines.clip_rt import decode

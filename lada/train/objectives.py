@@ -23,6 +23,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+from lada.losses import at_least_fp32
 from lada.train import distributed as D
 
 PRIMITIVES = ("translation", "rotation", "gripper")
@@ -131,7 +132,7 @@ class FinetuneObjective(nn.Module):
         if self.objective == "clip_rt":
             class_text = self.model.encode_descriptions(self.phrases)
             return {"L_CL": self.clip_rt(A, class_text, batch["motion_class"].to(dev))}
-        pred = self.model.predict_actions(A).float()                            # (n, K, 7)
+        pred = at_least_fp32(self.model.predict_actions(A))                     # (n, K, 7)
         target = batch["target"].to(dev)                                       # (n, K, 7)
         mask = batch["mask"].to(dev).to(pred.dtype)[..., None].expand_as(pred)  # (n, K, 7)
         # sum / (global count / W): DDP's mean over ranks then equals the global masked mean

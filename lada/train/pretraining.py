@@ -17,6 +17,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+from lada.losses import at_least_fp32
 from lada.train import distributed as D
 from lada.train.augment import augment, center_crop
 from lada.train.config import PretrainConfig
@@ -61,7 +62,7 @@ def evaluate(objective: PretrainObjective, data: Any, cfg: PretrainConfig, batch
         class_text = model.encode_descriptions(objective.phrases)
     for batch in eval_batches(data, batch_size, cfg.eval_batches,
                               functools.partial(_collate, motion=objective.variant == "clip_rt")):
-        A = objective.embed(center_crop(batch["image"], crop).to(dev), batch["instruction"]).float()
+        A = at_least_fp32(objective.embed(center_crop(batch["image"], crop).to(dev), batch["instruction"]))
         y = {n: batch[n].long() for n in PRIMITIVES}
         if class_text is None:
             pred = {n: v.argmax(1).cpu() for n, v in model.primitive_logits(A).items()}
@@ -78,7 +79,7 @@ def evaluate(objective: PretrainObjective, data: Any, cfg: PretrainConfig, batch
             hist[n] += torch.bincount(y[n], minlength=sizes[n]).double()
         uniq: dict[str, int] = {}
         own = torch.tensor([uniq.setdefault(d, len(uniq)) for d in batch["description"]])
-        P = model.encode_text(model.tokenize(list(uniq))).float()
+        P = at_least_fp32(model.encode_text(model.tokenize(list(uniq))))
         sims = nn.functional.normalize(A, dim=-1) @ nn.functional.normalize(P, dim=-1).T
         counts[0] += len(own)
         counts[1] += (sims.argmax(1).cpu() == own).sum()

@@ -42,32 +42,41 @@ def provenance(params: dict[str, Any]) -> dict[str, Any]:
 
 def run_evaluation(checkpoint: Path, tasks: list[Any], section: dict[str, Any], out: Path, run: Any,
                    trials: int | None, workers: int, params: dict[str, Any]) -> dict[str, Any]:
-    """Roll one checkpoint out on ``tasks`` (resumable, records in ``out/episodes.parquet``).
+    """Roll one checkpoint out on ``tasks`` (resumable, records in ``out/episodes.parquet``)."""
+    return run_evaluations({"policy": (checkpoint, tasks, out)}, section, run, trials, workers, params)["policy"]
+
+
+def run_evaluations(plans: dict[str, tuple[Path, list[Any], Path]], section: dict[str, Any], run: Any,
+                    trials: int | None, workers: int, params: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Roll several checkpoints out through one worker pool: ``plans`` maps a name to
+    (checkpoint, tasks, out folder); records go to ``<out>/episodes.parquet`` (resumable).
     The protocol is each task's own, with params ``render`` (shared with the demonstrations) and
-    then ``section['protocol']`` applied on top."""
+    then ``section['protocol']`` applied on top. Returns name -> summary."""
     from pipeline.params import render_options
 
     # Imported after the store check: the stage fails before any simulator is built.
     from lada.policy import load_policy
-    from lada.sim.rollout import evaluate
+    from lada.sim.rollout import EvalRequest, evaluate_all
 
-    out.mkdir(parents=True, exist_ok=True)
     n_videos = int(section.get("videos_per_task") or 0)
-    video_dir = out / "videos" if n_videos > 0 else None
+    inits = list(range(int(trials))) if trials else None
+    requests = []
+    for name, (checkpoint, tasks, out) in plans.items():
+        out.mkdir(parents=True, exist_ok=True)
+        requests.append(EvalRequest(name, functools.partial(load_policy, str(checkpoint)), tasks,
+                                    out / "episodes.parquet", inits, out / "videos" if n_videos > 0 else None))
     done = [0]
 
-    def progress(rec: dict[str, Any]) -> None:
+    def progress(name: str, rec: dict[str, Any]) -> None:
         done[0] += 1
         run.log_fn({"episodes_done": done[0], "success": float(rec["success"])}, done[0])
 
-    summary = evaluate(functools.partial(load_policy, str(checkpoint)), tasks,
-                       protocol={**render_options(params), **(section.get("protocol") or {})} or None,
-                       workers=workers,
-                       out_parquet=out / "episodes.parquet", inits=list(range(int(trials))) if trials else None,
-                       video_dir=video_dir, videos_per_task=n_videos, progress=progress)
-    if video_dir is not None and video_dir.exists():
-        run.log_artifact(video_dir, "videos")
-    return summary
+    summaries = evaluate_all(requests, protocol={**render_options(params), **(section.get("protocol") or {})} or None,
+                             workers=workers, videos_per_task=n_videos, progress=progress)
+    for req in requests:
+        if req.video_dir is not None and Path(req.video_dir).exists():
+            run.log_artifact(req.video_dir, "videos" if len(requests) == 1 else f"videos/{req.name}")
+    return summaries
 
 
 def eval(  # noqa: A001 -- the stage is called `lada eval`

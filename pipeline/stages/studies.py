@@ -33,7 +33,7 @@ def eval_generalization(
     """Cross-task and similar-task generalization on LIBERO-Goal at each training-data ratio."""
     from pipeline import tracking
     from pipeline.params import load_params
-    from pipeline.stages.evaluate import provenance, run_evaluation
+    from pipeline.stages.evaluate import provenance, run_evaluations
 
     params = load_params()
     g = dict(params.get("generalization") or {})
@@ -49,14 +49,15 @@ def eval_generalization(
         unknown = [i for v in settings.values() for i in v if i not in by_instr]
         if unknown:
             raise typer.BadParameter(f"held-out instructions not in {g.get('suite')}: {unknown}")
-        blocks: dict[str, dict[str, Any]] = {s: {} for s in settings}
-        for ratio in g.get("ratios", [0, 20, 50, 100]):
-            ckpt = models / f"{variant}-goal_r{ratio}" / "model.pt"
-            for setting, instrs in settings.items():
-                summary = run_evaluation(ckpt, [by_instr[i] for i in instrs], section,
-                                         out / variant / f"r{ratio}" / setting, run,
-                                         g.get("trials"), int(section.get("workers") or 1), params)
-                blocks[setting][str(ratio)] = summary["overall"]
+        # All ratio x setting evaluations through one worker pool (8 one-episode evaluations in the
+        # default profile: one pool each spent most of its time starting up, with one core idle).
+        ratios = [int(r) for r in g.get("ratios", [0, 20, 50, 100])]
+        plans = {f"r{ratio}/{setting}": (models / f"{variant}-goal_r{ratio}" / "model.pt",
+                                         [by_instr[i] for i in instrs], out / variant / f"r{ratio}" / setting)
+                 for ratio in ratios for setting, instrs in settings.items()}
+        summaries = run_evaluations(plans, section, run, g.get("trials"), int(section.get("workers") or 1), params)
+        blocks = {setting: {str(ratio): summaries[f"r{ratio}/{setting}"]["overall"] for ratio in ratios}
+                  for setting in settings}
         result = {"benchmark": "generalization", "variant": variant, **provenance(params),
                   "instructions": settings, "settings": blocks}
         _finish(run, metrics or Path("reports/metrics") / f"eval_generalization@{variant}.json", result)
@@ -72,7 +73,7 @@ def mimicgen_multitask(
     """Single-task vs multi-task training on Stack, StackThree and Threading (MimicGen)."""
     from pipeline import tracking
     from pipeline.params import load_params
-    from pipeline.stages.evaluate import provenance, run_evaluation
+    from pipeline.stages.evaluate import provenance, run_evaluations
 
     params = load_params()
     m = dict(params.get("multitask") or {})
@@ -86,12 +87,11 @@ def mimicgen_multitask(
     with tracking.stage_run("mimicgen_multitask", variant, params, keys=["profile", "multitask"]) as run:
         from lada.sim.base import get_suite
 
-        single: dict[str, Any] = {}
-        for family, suite in families.items():
-            ckpt = models / f"{variant}-single_{family}" / "model.pt"
-            summary = run_evaluation(ckpt, get_suite(suite), section, out / variant / family, run,
-                                     section.get("trials"), int(section.get("workers") or 1), params)
-            single[family] = summary["overall"]
+        plans = {family: (models / f"{variant}-single_{family}" / "model.pt", get_suite(suite), out / variant / family)
+                 for family, suite in families.items()}
+        summaries = run_evaluations(plans, section, run, section.get("trials"), int(section.get("workers") or 1),
+                                    params)
+        single = {family: summaries[family]["overall"] for family in families}
         missing = [s for s in families.values() if s not in multi.get("per_suite", {})]
         if missing:
             raise typer.BadParameter(f"{multi_path} has no results for {missing}")
