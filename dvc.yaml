@@ -103,6 +103,8 @@ stages:
       - finetune.eval_every
       - finetune.eval_batches
       - finetune.optim
+      - finetune.augment
+      - finetune.freeze
       - finetune.benchmarks.${item.benchmark}
     outs:
       - models/finetune/${item.variant}-${item.benchmark}
@@ -131,6 +133,8 @@ stages:
       - finetune.batch_size
       - finetune.steps
       - finetune.optim
+      - finetune.augment
+      - finetune.freeze
       - finetune.benchmarks.${item.benchmark}
     outs:
       - models/finetune/${item.variant}-${item.benchmark}

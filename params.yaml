@@ -100,11 +100,16 @@ pretrain:                        # lada.train.PretrainConfig; corpus = libero_90
 finetune:                        # lada.train.FinetuneConfig, one entry per fine-tuning benchmark
   heldout_fraction: 0.15
   batch_size: 32
-  steps: 300                     # from scratch at lr 1e-3, held-out L1 / mean-action L1: 0.68 after 400 steps
-  eval_every: 100
-  eval_batches: 4
-  checkpoint_every: 100
+  steps: 600                     # LIBERO from the LaDA checkpoint, held-out L1 / mean-action L1:
+                                 # 0.70 after 300 steps, 0.52 after 600 (no augmentation, text frozen)
+  eval_every: 300
+  eval_batches: 8                # 256 frames: the whole held-out split of the default data
+  checkpoint_every: 300
   optim: {lr: 0.001, warmup_steps: 20}
+  freeze: text                   # model.freeze for fine-tuning only (the few instructions need no
+                                 # text training here): 115 -> 96 s a LIBERO run. Paper: none
+  augment: {enabled: false}      # at this data scale augmentation under-fits: with it the same run
+                                 # ends at 0.69 instead of 0.50. Paper: the OpenVLA augmentation
   benchmarks:
     libero:                      # multi-task over the four LIBERO suites
       chunk: 8

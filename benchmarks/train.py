@@ -45,9 +45,9 @@ def main() -> None:
                  train_data=FinetuneItems(4 * a.batch, size=128, chunk=8), heldout_data=FinetuneItems(a.batch, size=128, chunk=8))
     rates["finetune/l1"] = (max(speeds), float(torch.tensor(speeds).median()))
     base = rates.get("pretrain/lada", (None,))[0]
-    from lada.model import ModelConfig, _open_clip
+    from lada.model import ModelConfig, open_clip_module
     name = ModelConfig().clip_model
-    size = _open_clip().get_model_config(name)["vision_cfg"]["image_size"]
+    size = open_clip_module().get_model_config(name)["vision_cfg"]["image_size"]
     print(f"torch threads {a.threads}, batch {a.batch}, {a.steps} steps, images 128x128 -> {name} at {size}px")
     for k, (best, median) in rates.items():
         ratio = f"  ({best / base:.2f}x lada pretraining, best vs best)" if base else ""

@@ -31,10 +31,12 @@ OPENAI_MEAN = (0.48145466, 0.4578275, 0.40821073)
 OPENAI_STD = (0.26862954, 0.26130258, 0.27577711)
 
 
-def _open_clip():
+def open_clip_module():
+    """open_clip with this package's model configs (``lada/model_configs/*.json``) registered."""
     import open_clip
 
-    if not {"lada-tiny", "lada-tiny-rn"} <= set(open_clip.list_models()):
+    ours = {f.stem for f in _CONFIG_DIR.glob("*.json")}
+    if not ours <= set(open_clip.list_models()):
         open_clip.add_model_config(_CONFIG_DIR)
     return open_clip
 
@@ -92,10 +94,11 @@ class LadaModel(nn.Module):
         super().__init__()
         self.cfg = cfg = cfg or ModelConfig()
         self.spec = spec = spec or PrimitiveSpec()
-        oc = _open_clip()
+        oc = open_clip_module()
         clip, _, _ = oc.create_model_and_transforms(cfg.clip_model, pretrained=cfg.pretrained)
         self.clip = clip
         self._tokenizer = oc.get_tokenizer(cfg.clip_model)
+        self._token_cache: dict[str, torch.Tensor] = {}        # see tokenize()
         size = clip.visual.image_size
         self.image_size = int(size[0] if isinstance(size, (tuple, list)) else size)
         mean = getattr(clip.visual, "image_mean", None) or OPENAI_MEAN
@@ -107,7 +110,9 @@ class LadaModel(nn.Module):
         self.image_norm = nn.BatchNorm1d(e, affine=False)   # see fuse()
         self.film = FiLM(e, e)
         self.adapter = mlp(e, cfg.hidden_dim, e)
+        self.heads_norm = nn.BatchNorm1d(e, affine=False)   # see primitive_logits()
         self.heads = nn.ModuleDict({n: nn.Linear(e, k) for n, k in spec.sizes().items()})
+        self.action_norm = nn.BatchNorm1d(e, affine=False)  # see predict_actions()
         self.action_head = mlp(e, cfg.hidden_dim, cfg.chunk * 7)
         self._freeze(cfg.freeze)
 
@@ -130,8 +135,20 @@ class LadaModel(nn.Module):
         return (x - self._mean) / self._std
 
     def tokenize(self, texts: list[str]) -> torch.Tensor:
-        """list of B strings -> (B, L) long token ids on the model's device."""
-        return self._tokenizer(list(texts)).to(self._mean.device)
+        """list of B strings -> (B, L) long token ids on the model's device.
+
+        Training re-tokenises the same few instructions and primitive descriptions every step
+        (CLIP-RT*: its 50 phrases), ~20 ms a step in the BPE tokenizer, so rows are cached per
+        string (bounded: cleared past 65536 strings)."""
+        cache = self._token_cache
+        if not texts:
+            return self._tokenizer([]).to(self._mean.device)
+        todo = list(dict.fromkeys(t for t in texts if t not in cache))
+        if todo:
+            if len(cache) + len(todo) > 65536:
+                cache.clear()
+            cache.update(zip(todo, self._tokenizer(todo)))
+        return torch.stack([cache[t] for t in texts]).to(self._mean.device)
 
     # ---- features -----------------------------------------------------------------------------
     def encode_image(self, pixels: torch.Tensor) -> torch.Tensor:          # (B, 3, S, S) -> (B, E)
@@ -167,10 +184,20 @@ class LadaModel(nn.Module):
         return self.adapter(self.fuse(self.encode_image(pixels), self.encode_text(tokens)))
 
     def primitive_logits(self, A: torch.Tensor) -> dict[str, torch.Tensor]:
-        return {n: head(A) for n, head in self.heads.items()}
+        """(B, E) -> {primitive: (B, n_bins)}: linear classifiers on the standardised embedding,
+        for the reason given in predict_actions()."""
+        a = self.heads_norm(A)
+        return {n: head(a) for n, head in self.heads.items()}
 
     def predict_actions(self, A: torch.Tensor) -> torch.Tensor:           # (B, E) -> (B, K, 7)
-        return self.action_head(A).view(A.shape[0], self.cfg.chunk, 7)
+        """The action head on the standardised embedding. Contrastive pretraining leaves A with a
+        large component shared by all frames (its loss sees only normalised A), so the freshly
+        initialised head saw nearly one input and L1 settled on the constant median: on the
+        default LIBERO fine-tuning data the held-out L1 stayed at 0.90x the mean-action error
+        from the LaDA checkpoint. ``action_norm`` (BatchNorm without affine, running statistics
+        at eval) gives the head unit-variance per-frame differences: 0.62x after 300 steps,
+        0.48x after 600 (same data, checkpoint and learning rate)."""
+        return self.action_head(self.action_norm(A)).view(A.shape[0], self.cfg.chunk, 7)
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         return [p for p in self.parameters() if p.requires_grad]

@@ -158,6 +158,9 @@ finetune:
   optim:
     lr: 0.0001
     warmup_steps: 1000
+  freeze: none
+  augment:
+    enabled: true
   benchmarks:
     libero:
       chunk: 8

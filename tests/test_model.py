@@ -1,3 +1,5 @@
+import copy
+
 import pytest
 import torch
 
@@ -86,3 +88,29 @@ def test_fuse_standardises_image_features_that_share_one_large_component(tiny_mo
     m.eval()
     assert m.fuse(v[:1], l[:1]).shape == (1, m.embed_dim)
     m.train()
+
+
+def test_tokenize_cache_gives_the_tokenizers_rows_in_order(tiny_model):
+    texts = ["move left fast", "pick up the black bowl", "move left fast", "close the gripper"]
+    first = tiny_model.tokenize(texts)
+    assert torch.equal(first, tiny_model._tokenizer(texts))
+    again = tiny_model.tokenize(list(reversed(texts)))            # all rows now come from the cache
+    assert torch.equal(again, tiny_model._tokenizer(list(reversed(texts))))
+    assert tiny_model.tokenize([]).shape[0] == 0
+
+
+def test_heads_see_standardised_embeddings(tiny_model):
+    """A large component shared by every row of A must not reach the primitive or action heads
+    (contrastive pretraining leaves one; see LadaModel.predict_actions)."""
+    was, saved = tiny_model.training, copy.deepcopy(tiny_model.state_dict())   # BN running stats
+    tiny_model.train()
+    A = torch.randn(16, tiny_model.embed_dim)
+    shifted = A * 0.1 + 50.0                    # same per-row differences, huge shared offset
+    with torch.no_grad():
+        a, b = tiny_model.predict_actions(A), tiny_model.predict_actions(shifted)
+        la, lb = tiny_model.primitive_logits(A), tiny_model.primitive_logits(shifted)
+    tiny_model.load_state_dict(saved)
+    tiny_model.train(was)
+    assert torch.allclose(a, b, atol=1e-2)          # un-normalised, the offset moves them by O(10)
+    for n in la:
+        assert torch.allclose(la[n], lb[n], atol=1e-2)

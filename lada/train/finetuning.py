@@ -18,8 +18,8 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from lada.train import checkpoint as C
 from lada.losses import at_least_fp32
+from lada.train import checkpoint as C
 from lada.train import distributed as D
 from lada.train.augment import augment, center_crop
 from lada.train.config import FinetuneConfig, diff_keys
@@ -30,6 +30,8 @@ from lada.train.objectives import FinetuneObjective, motion_class_targets
 
 # model keys a fine-tuning run may change relative to its pretraining checkpoint
 _FINETUNE_MODEL_KEYS = ("chunk", "freeze", "pretrained")
+# the action head and its input normalisation are fine-tuning's own: never taken from pretraining
+_HEAD_KEYS = ("action_head.", "action_norm.")
 
 
 def _collate(items: list[dict[str, Any]], norm: ActionNormalizer, motion: bool) -> dict[str, Any]:
@@ -141,9 +143,9 @@ def finetune(cfg: FinetuneConfig, out_dir: str | Path, log_fn: LogFn | None = No
     # weights come from the checkpoint, so OpenCLIP's own pretrained weights are not loaded twice
     model = LadaModel(dataclasses.replace(cfg.model, pretrained=None) if pre else cfg.model, spec)
     if pre is not None:
-        own = {k: v for k, v in pre["model"].items() if not k.startswith("action_head.")}
+        own = {k: v for k, v in pre["model"].items() if not k.startswith(_HEAD_KEYS)}
         missing, unexpected = model.load_state_dict(own, strict=False)
-        missing = [k for k in missing if not k.startswith("action_head.")]
+        missing = [k for k in missing if not k.startswith(_HEAD_KEYS)]
         if missing or unexpected:
             raise ValueError(f"{cfg.pretrained}: weights do not fit the model (missing {missing[:5]}, unexpected {unexpected[:5]})")
     objective = FinetuneObjective(model, cfg.objective).to(info.device)

@@ -3,7 +3,8 @@ write the metrics JSON (rank 0 only under torchrun). Orchestration only.
 
 params.yaml sections read: ``model``, ``primitives``, ``pretrain`` (with optional per-variant
 overrides under ``pretrain.variants.<variant>``) and ``finetune`` (with per-benchmark
-``finetune.benchmarks.<benchmark>``: ``sources``, ``chunk`` and any overrides).
+``finetune.benchmarks.<benchmark>``: ``sources``, ``chunk`` and any overrides). ``chunk`` and
+``freeze`` given in ``finetune`` or a benchmark override the ``model`` section for fine-tuning only.
 """
 
 from __future__ import annotations
@@ -93,8 +94,10 @@ def finetune(
         raise typer.BadParameter(f"benchmark {benchmark!r} not in {params}: finetune.benchmarks has {sorted(benchmarks)}")
     bench = dict(benchmarks[benchmark])
     model = dict(p.get("model") or {})
-    if "chunk" in bench:
-        model["chunk"] = bench.pop("chunk")
+    for key in ("chunk", "freeze"):             # fine-tuning's own model keys: section, then benchmark
+        for src in (section, bench):
+            if key in src:
+                model[key] = src.pop(key)
     ckpt = None if variant == "scratch" else str(pretrained or Path("models/pretrain") / variant / "model.pt")
     cfg = FinetuneConfig.from_dict({**section, **bench, "model": model, "primitives": p.get("primitives") or {},
                                     "pretrained": ckpt, "objective": "clip_rt" if variant == "clip_rt" else "l1"})
