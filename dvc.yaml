@@ -166,8 +166,8 @@ stages:
         - reports/metrics/eval_libero@${item}.json:
             cache: false
 
-  eval_mimicgen:                           # Table 2 rows (the ablations are a LIBERO study: Table 3)
-    foreach: ${study_variants}
+  eval_mimicgen:                           # Table 2 rows; every fine-tuned variant, as the ablations flow runs them
+    foreach: ${variants}
     do:
       cmd: >-
         lada eval --benchmark mimicgen --variant ${item} --checkpoint models/finetune/${item}-mimicgen/model.pt

@@ -190,3 +190,19 @@ def test_served_ablations_deployment_runs_stages_and_dvc_commits(tmp_path):
         rows = sorted(db.execute("select name, status from runs").fetchall())
     assert len(rows) == 2 and rows[0][0].startswith("ablations@") and rows[1][0] == "repro"
     assert {status for _, status in rows} == {"FINISHED"}
+
+
+def test_real_dvc_yaml_defines_every_stage_of_the_default_ablation_sweep():
+    """`prefect deployment run ablations/ablations` with the default params plans
+    pretrain@v -> finetune@v-b -> eval_b@v for every variant x benchmark: each must be a stage of the
+    real dvc.yaml (eval_mimicgen once covered only the study variants, and the default sweep failed)."""
+    from pipeline.dvcfile import load_stages
+    from pipeline.flows import stage_names
+    from pipeline.params import load_params
+
+    root = Path(__file__).resolve().parents[1]
+    params = load_params(root / "params.yaml")
+    stages = load_stages(root / "dvc.yaml", params)
+    names = stage_names(params["variants"], params["benchmarks"])
+    assert len(names) == len(params["variants"]) * (1 + 2 * len(params["benchmarks"]))
+    assert [n for n in names if n not in stages] == []

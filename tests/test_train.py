@@ -217,7 +217,7 @@ def test_stages_train_from_frames_directories(tmp_path):
               "pretrain": dict(run, sources={"fixture": str(tmp_path / "frames")}, shuffle_buffer=8,
                                variants={"no_aw": {"fixed_weights": [0.3, 0.7]}}),
               "finetune": dict(run, benchmarks={"fix": {"sources": {"fixture": str(tmp_path / "frames")}, "chunk": 3}},
-                               task_ratio=0.5)}
+                               task_ratio=0.5, freeze="text", augment={"enabled": False})}
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
     stage.pretrain(variant="no_aw", params=tmp_path / "params.yaml", out=tmp_path / "pre",
                    metrics=tmp_path / "m" / "pretrain@no_aw.json", resume=False, log_every=1)
@@ -230,6 +230,12 @@ def test_stages_train_from_frames_directories(tmp_path):
     assert f["heldout"]["l1"] > 0 and f["heldout"]["l1_mean_action"] > 0 and f["heldout"]["chunk_positions"] == 3
     ck = torch.load(tmp_path / "ft" / "model.pt", weights_only=True)
     assert ck["config"]["pretrained"] == str(tmp_path / "pre" / "model.pt") and ck["model"]["action_head.4.bias"].shape == (21,)
+    # finetune.freeze overrides model.freeze for fine-tuning only: the text tower left as pretrained
+    pre = torch.load(tmp_path / "pre" / "model.pt", weights_only=True)
+    assert ck["config"]["model"]["freeze"] == "text" and pre["config"]["model"]["freeze"] == "none"
+    assert torch.equal(ck["model"]["clip.token_embedding.weight"], pre["model"]["clip.token_embedding.weight"])
+    assert not torch.equal(ck["model"]["action_norm.running_mean"], pre["model"]["action_norm.running_mean"])
+    assert ck["config"]["augment"]["enabled"] is False
     # resuming the finished run with the same params is a no-op that re-evaluates
     stage.finetune(variant="no_aw", benchmark="fix", params=tmp_path / "params.yaml", pretrained=tmp_path / "pre" / "model.pt",
                    out=tmp_path / "ft", metrics=tmp_path / "m" / "ft2.json", resume=True, log_every=1)
