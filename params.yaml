@@ -101,7 +101,7 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
   heldout_fraction: 0.15
   batch_size: 32
   steps: 600                     # LIBERO from the LaDA checkpoint, held-out L1 / mean-action L1:
-                                 # 0.70 after 300 steps, 0.52 after 600 (no augmentation, text frozen)
+                                 # 0.63 after 600 steps, 0.60 after 900 (no augmentation, text frozen)
   eval_every: 300
   eval_batches: 8                # 256 frames: the whole held-out split of the default data
   checkpoint_every: 300
@@ -165,9 +165,9 @@ eval:
     trials: 1                    # init states per task (paper: 50)
     workers: 2
     videos_per_task: 1
-  mimicgen:
-    suites: [Coffee_D0, Coffee_D1, Stack_D0, Stack_D1, StackThree_D0, StackThree_D1, Threading_D0,
-             ThreePieceAssembly_D0, ThreePieceAssembly_D1]
+  mimicgen:                      # the five D0 variants (paper: all nine, 50 trials). All nine cost
+                                 # 77-135 s per model variant (session-4 run), mostly 500-step rollouts
+    suites: [Coffee_D0, Stack_D0, StackThree_D0, Threading_D0, ThreePieceAssembly_D0]
     trials: 1                    # paper: 50
     workers: 2
     videos_per_task: 0

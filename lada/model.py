@@ -195,8 +195,8 @@ class LadaModel(nn.Module):
         initialised head saw nearly one input and L1 settled on the constant median: on the
         default LIBERO fine-tuning data the held-out L1 stayed at 0.90x the mean-action error
         from the LaDA checkpoint. ``action_norm`` (BatchNorm without affine, running statistics
-        at eval) gives the head unit-variance per-frame differences: 0.62x after 300 steps,
-        0.48x after 600 (same data, checkpoint and learning rate)."""
+        at eval) gives the head unit-variance per-frame differences: the default pipeline's
+        LIBERO fine-tune (600 steps) ends at 0.63x (reports/metrics/finetune@lada-libero.json)."""
         return self.action_head(self.action_norm(A)).view(A.shape[0], self.cfg.chunk, 7)
 
     def trainable_parameters(self) -> list[nn.Parameter]:

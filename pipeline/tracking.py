@@ -41,7 +41,9 @@ DEFAULT_EXPERIMENT = "lada"
 _BAD_KEY = re.compile(r"[^A-Za-z0-9_\-. /]")
 _PARAM_VALUE_MAX = 6000          # MLflow 3's limit on a param value's length
 _LIST_MAX = 4                    # longer numeric lists are data, not metrics
-_BATCH = 100                     # params per log_batch call (MLflow's limit); metrics allow 1000
+_BATCH = 100                     # params per log_batch call (MLflow's limit)
+_METRICS_PER_BATCH = 1000        # metrics per log_batch call (MLflow's limit)
+_FLUSH_SECONDS = 10.0            # buffered step-wise metrics reach MLflow at most this late
 
 
 class TrackingStoreUnavailable(RuntimeError):
@@ -149,31 +151,65 @@ def _atomic_write_text(path: Path, text: str) -> None:
 
 @dataclass
 class StageRun:
-    """The active stage run. ``log_fn`` is what the library's ``log_fn(metrics, step)`` receives."""
+    """The active stage run. ``log_fn`` is what the library's ``log_fn(metrics, step)`` receives.
+
+    Step-wise metrics are buffered and sent in batches (at most ``_FLUSH_SECONDS`` late, and at
+    the end of the run): one synchronous sqlite ``log_batch`` per training step cost 17 ms, ~10 s
+    of a 600-step fine-tune on the 2-core machine (cProfile of ``lada finetune``).
+    """
 
     run_id: str
     name: str
     uri: str
     curve_path: Path | None = None
     _curve: list[dict[str, float]] = field(default_factory=list, repr=False)
+    _pending: list[Any] = field(default_factory=list, repr=False)
+    _last_flush: float = field(default=0.0, repr=False)
+    _mlflow_client: Any = field(default=None, repr=False)
 
-    def log_metrics(self, metrics: Mapping[str, Any], step: int | None = None) -> dict[str, float]:
-        """Log the numeric leaves of ``metrics`` (flattened with '.'); return what was logged."""
+    def client(self) -> Any:
+        if self._mlflow_client is None:
+            self._mlflow_client = _client(self.uri)
+        return self._mlflow_client
+
+    def _metrics(self, metrics: Mapping[str, Any], step: int | None) -> tuple[dict[str, float], list[Any]]:
         import time
         from mlflow.entities import Metric
         vals = numeric_items(metrics)
         ts = int(time.time() * 1000)
-        ms = [Metric(k, v if math.isfinite(v) else float("nan"), ts, int(step or 0)) for k, v in vals.items()]
-        client = _client(self.uri)
-        for i in range(0, len(ms), 1000):
-            client.log_batch(self.run_id, metrics=ms[i:i + 1000])
+        return vals, [Metric(k, v if math.isfinite(v) else float("nan"), ts, int(step or 0))
+                      for k, v in vals.items()]
+
+    def _send(self, ms: list[Any]) -> None:
+        for i in range(0, len(ms), _METRICS_PER_BATCH):
+            self.client().log_batch(self.run_id, metrics=ms[i:i + _METRICS_PER_BATCH])
+
+    def log_metrics(self, metrics: Mapping[str, Any], step: int | None = None) -> dict[str, float]:
+        """Log the numeric leaves of ``metrics`` (flattened with '.') now; return what was logged."""
+        vals, ms = self._metrics(metrics, step)
+        self._send(ms)
         return vals
 
     def log_fn(self, metrics: Mapping[str, Any], step: int) -> None:
-        """Step-wise curves: to MLflow, and to the curve CSV (step + one column per metric) if any."""
-        vals = self.log_metrics(metrics, step)
+        """Step-wise curves: to MLflow (buffered, see the class) and to the curve CSV if any."""
+        import time
+        vals, ms = self._metrics(metrics, step)
+        self._pending.extend(ms)
+        now = time.monotonic()
+        if not self._last_flush:
+            self._last_flush = now
+        if len(self._pending) >= _METRICS_PER_BATCH or now - self._last_flush >= _FLUSH_SECONDS:
+            self.flush()
         if self.curve_path is not None:
             self._curve.append({"step": float(step), **vals})
+
+    def flush(self) -> None:
+        """Send the buffered step-wise metrics."""
+        import time
+        pending, self._pending = self._pending, []
+        self._last_flush = time.monotonic()
+        if pending:
+            self._send(pending)
 
     def log_metrics_json(self, path: str | os.PathLike[str], metrics: Mapping[str, Any]) -> None:
         """Write the DVC metrics JSON and log the same dict's numeric leaves to MLflow."""
@@ -187,7 +223,7 @@ class StageRun:
         p = Path(path)
         if not p.exists():
             raise FileNotFoundError(f"artifact to log does not exist: {p}")
-        client = _client(self.uri)
+        client = self.client()
         if p.is_dir():
             client.log_artifacts(self.run_id, str(p), artifact_path)
         else:
@@ -320,6 +356,7 @@ def stage_run(stage: str, item: str | None, params: Mapping[str, Any], parent: s
             yield run
         finally:
             _CURRENT.pop()
+            run.flush()
             run._write_curve()
             if run.curve_path is not None and run.curve_path.exists():
                 run.log_artifact(run.curve_path, "curves")
@@ -330,7 +367,7 @@ def _log_params(run: StageRun, params: Mapping[str, Any]) -> None:
     flat = flatten(params)
     ps = [Param(_key(k), (v if isinstance(v, str) else json.dumps(v, default=str))[:_PARAM_VALUE_MAX])
           for k, v in flat.items()]
-    client = _client(run.uri)
+    client = run.client()
     for i in range(0, len(ps), _BATCH):
         client.log_batch(run.run_id, params=ps[i:i + _BATCH])
 

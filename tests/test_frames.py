@@ -147,3 +147,37 @@ def test_finetune_task_ratio_keeps_exact_share_chosen_by_seed(sources):
     assert len(ds.dropped) == n_eps - round(0.5 * n_eps)
     assert half0 != half1 or n_eps <= 1
     assert rows_per_ep.height == n_eps
+
+
+def test_decode_cache_gives_the_same_stream_decodes_once_and_keeps_its_budget(sources, monkeypatch):
+    import lada.data.frames as F
+
+    calls = []
+    real = F.decode_resize
+    monkeypatch.setattr(F, "decode_resize", lambda data, size: calls.append(1) or real(data, size))
+
+    def epochs(ds, n):
+        out = []
+        for e in range(n):
+            ds.set_epoch(e)
+            out.append([(it["instruction"], it["image"].clone(), it["actions"]) for it in ds])
+        return out
+
+    mk = lambda mb: FinetuneDataset(sources, image_size=16, chunk=4, seed=1, shuffle_buffer=8,  # noqa: E731
+                                    heldout_fraction=0.2, decode_cache_mb=mb)
+    plain = epochs(mk(0), 2)
+    n_plain = len(calls)
+    calls.clear()
+    cached_ds = mk(64)
+    cached = epochs(cached_ds, 2)
+    assert len(calls) == len(plain[0]) and n_plain == 2 * len(plain[0])   # decoded once, not per epoch
+    for a, b in zip(plain, cached):
+        assert len(a) == len(b) > 0
+        for (ia, xa, aa), (ib, xb, ab) in zip(a, b):
+            assert ia == ib and torch.equal(xa, xb) and torch.equal(aa, ab)
+    # a budget smaller than the data caches what fits and no more; the stream is still the same
+    small = mk(16 * 16 * 3 * 5 / 2 ** 20 + 0.02)
+    assert [torch.equal(x, y[1]) for x, y in zip([i["image"] for i in small], plain[0])] == [True] * len(plain[0])
+    assert 0 < len(small._decoded) < len(plain[0]) and small._cached_bytes <= small.decode_cache_bytes
+    with pytest.raises(ValueError, match="decode_cache_mb"):
+        mk(-1)

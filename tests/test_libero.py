@@ -75,8 +75,14 @@ def test_frames_are_the_protocols_180_degree_rotation_of_robosuite_camera(env):
     ours = env.render()["agentview"]
     if env.sim._render_context_offscreen is None:
         env.sim.add_render_context(MjRenderContextOffscreen(env.sim, device_id=-1))
+    vopt = env.sim._render_context_offscreen.vopt
+    # what robosuite's env sets up for its camera observations (render_collision_mesh=False,
+    # render_visual_mesh=True: robosuite/environments/base.py)
+    vopt.geomgroup[0], vopt.geomgroup[1] = 0, 1
     raw = env.sim.render(camera_name="agentview", width=128, height=128)   # robosuite's observation pixels
     assert np.array_equal(ours, raw[::-1, ::-1])
+    vopt.geomgroup[0] = 1                                     # collision meshes drawn too: other pixels
+    assert not np.array_equal(ours, env.sim.render(camera_name="agentview", width=128, height=128)[::-1, ::-1])
 
 
 def test_render_options_are_validated(env):

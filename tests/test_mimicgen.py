@@ -222,3 +222,26 @@ def test_reset_random_draws_fresh_scenes(envs):
     cube = env.raw.body_pos("cubeA")[:2] - env.raw.table_offset[:2]
     evals = load_init_states("Stack_D1")["pose__cubeA"][:, :2]
     assert np.linalg.norm(evals - cube, axis=1).min() > 1e-6      # not one of the evaluation scenes
+
+
+@pytest.mark.parametrize("variant", ["Coffee_D0", "Stack_D0", "Threading_D0", "ThreePieceAssembly_D0"])
+def test_every_object_is_drawn_and_no_collision_geom_is(envs, variant):
+    """Frames show the visual geoms (group 1) only, as robosuite's cameras do; our own assets are
+    drawn through their visual copies (a group-0-only asset would vanish from every frame)."""
+    import mujoco
+
+    from lada.sim.render import scene_option
+
+    env = envs(variant)
+    env.reset(0)
+    m, d = env.sim.model._model, env.sim.data._data
+    r = mujoco.Renderer(m, 128, 128)
+    r.enable_segmentation_rendering()
+    r.update_scene(d, camera=env.task.protocol.camera, scene_option=scene_option())
+    seg = r.render()
+    r.close()
+    ids = np.unique(seg[..., 0][seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)])
+    assert len(ids) > 0 and (m.geom_group[ids] == 1).all()
+    names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, int(i)) or "" for i in ids]
+    for p in env.spec.placements:
+        assert any(n.startswith(f"{p.name}_") for n in names), f"{variant}: {p.name} not drawn"

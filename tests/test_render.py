@@ -12,7 +12,7 @@ SCRIPT = textwrap.dedent("""
     from lada.sim.render import RenderConfig, SceneRenderer
     m = mujoco.MjModel.from_xml_string(
         "<mujoco><worldbody><light pos='0 0 1'/><camera name='agentview' pos='0 -0.5 0.3'"
-        " xyaxes='1 0 0 0 0.5 1'/><geom type='box' size='.1 .1 .1' rgba='1 0 0 1'/></worldbody></mujoco>")
+        " xyaxes='1 0 0 0 0.5 1'/><geom type='box' size='.1 .1 .1' rgba='1 0 0 1' group='1'/></worldbody></mujoco>")
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
     frame = SceneRenderer(m, RenderConfig(image_size=32)).render(d)["agentview"]
@@ -39,7 +39,7 @@ def test_render_options_reach_the_framebuffer_and_the_eval_protocol():
 
     xml = ("<mujoco><visual><quality offsamples='4'/></visual><worldbody><light pos='0 0 1'/>"
            "<camera name='agentview' pos='0 -0.5 0.3' xyaxes='1 0 0 0 0.5 1'/>"
-           "<geom type='box' size='.1 .1 .1' euler='0 0 30'/></worldbody></mujoco>")
+           "<geom type='box' size='.1 .1 .1' euler='0 0 30' group='1'/></worldbody></mujoco>")
     frames = {}
     for ms in (True, False):
         m = mujoco.MjModel.from_xml_string(xml)

@@ -175,3 +175,32 @@ def test_two_stage_pipeline_against_a_real_mlflow_server(tmp_path, monkeypatch):
         _stop(server)
         log.close()
     assert server.poll() is not None
+
+
+def test_step_metrics_are_batched_and_all_reach_the_store_even_when_the_stage_fails(tmp_path, monkeypatch):
+    from mlflow.tracking import MlflowClient
+
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    monkeypatch.setenv("LADA_MLFLOW_EXPERIMENT", "batching-test")
+    monkeypatch.delenv(T.PARENT_ENV, raising=False)
+    calls = []
+    original = MlflowClient.log_batch
+
+    def counting(self, run_id, metrics=(), *a, **kw):
+        calls.append(len(metrics))
+        return original(self, run_id, metrics, *a, **kw)
+
+    monkeypatch.setattr(MlflowClient, "log_batch", counting)
+    steps = 450                                   # 3 metrics a step: 1350 values
+    with pytest.raises(RuntimeError, match="boom at 449"):
+        with T.stage_run("finetune", "lada", {"seed": 0}, keys=["seed"]) as run:
+            for step in range(steps):
+                T.log_fn({"L1": 1.0 / (step + 1), "lr": 0.1, "grad_norm": float(step)}, step)
+            raise RuntimeError("boom at 449")
+    metric_calls = [n for n in calls if n]
+    assert sum(metric_calls) == 3 * steps and len(metric_calls) <= 3     # not one call per step
+    client = MlflowClient(uri)
+    hist = client.get_metric_history(run.run_id, "grad_norm")
+    assert sorted(m.step for m in hist) == list(range(steps))            # the last batch was flushed
+    assert client.get_run(run.run_id).info.status == "FAILED"

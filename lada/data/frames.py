@@ -9,6 +9,13 @@ Both datasets are ``IterableDataset``s that split row groups over DataLoader wor
 ranks (``rank/world_size``), shuffle through a bounded buffer of undecoded rows, decode images
 in the worker, and are deterministic for a (seed, epoch, world size, workers). The held-out split
 is by episode: ``hash(episode_id) < heldout_fraction`` (blake2b, independent of the seed).
+
+``decode_cache_mb`` keeps decoded images, keyed by their encoded bytes, up to that many MiB (no
+eviction; 0 = off): a small dataset read for many epochs is decoded once instead of every epoch
+(JPEG decode + resize was 16 s of a 95-s, 600-step fine-tune on the 2-core machine). A cached
+image is the decode of the same bytes, so the stream is identical with or without the cache. The
+cache lives in the process that iterates: the main process with ``num_workers=0``; DataLoader
+workers are re-created every epoch and start empty.
 """
 
 from __future__ import annotations
@@ -86,7 +93,8 @@ class _FrameStream(IterableDataset):
     columns: tuple[str, ...] = ()
 
     def __init__(self, sources: dict[str, str], image_size: int, seed: int, split: str,
-                 heldout_fraction: float, shuffle_buffer: int, rank: int, world_size: int) -> None:
+                 heldout_fraction: float, shuffle_buffer: int, rank: int, world_size: int,
+                 decode_cache_mb: float = 0.0) -> None:
         super().__init__()
         if not sources:
             raise ValueError("sources must name at least one frames directory")
@@ -100,6 +108,11 @@ class _FrameStream(IterableDataset):
         self.sources, self.image_size, self.seed, self.split = dict(sources), image_size, seed, split
         self.heldout_fraction, self.shuffle_buffer = heldout_fraction, shuffle_buffer
         self.rank, self.world_size, self.epoch = rank, world_size, 0
+        if decode_cache_mb < 0:
+            raise ValueError(f"decode_cache_mb must be >= 0, got {decode_cache_mb}")
+        self.decode_cache_bytes = int(decode_cache_mb * 2 ** 20)
+        self._decoded: dict[bytes, torch.Tensor] = {}
+        self._cached_bytes = 0
         self.units: dict[str, list[tuple]] = {}
         for name, d in self.sources.items():
             units = []
@@ -154,8 +167,21 @@ class _FrameStream(IterableDataset):
 
     def _finish(self, rec: dict) -> dict:
         rec = dict(rec)
-        rec["image"] = decode_resize(rec["image"], self.image_size)
+        rec["image"] = self._decode(rec["image"])
         return rec
+
+    def _decode(self, data: bytes) -> torch.Tensor:
+        """(size, size, 3) uint8 for encoded ``data``, from the decode cache when it is there."""
+        if not self.decode_cache_bytes:
+            return decode_resize(data, self.image_size)
+        img = self._decoded.get(data)
+        if img is None:
+            img = decode_resize(data, self.image_size)
+            cost = img.nbytes + len(data)
+            if self._cached_bytes + cost <= self.decode_cache_bytes:
+                self._decoded[data] = img
+                self._cached_bytes += cost
+        return img
 
     def _stream(self, rng: np.random.Generator, gid: int, total: int) -> Iterator[dict]:
         raise NotImplementedError
@@ -203,9 +229,9 @@ class PretrainDataset(_FrameStream):
     def __init__(self, sources: dict[str, str], weights: dict[str, float] | None = None,
                  image_size: int = 128, seed: int = 0, shuffle_buffer: int = 2048,
                  split: str = "train", heldout_fraction: float = 0.05, rank: int = 0,
-                 world_size: int = 1) -> None:
+                 world_size: int = 1, decode_cache_mb: float = 0.0) -> None:
         super().__init__(sources, image_size, seed, split, heldout_fraction, shuffle_buffer,
-                         rank, world_size)
+                         rank, world_size, decode_cache_mb)
         if weights is not None:
             unknown = set(weights) - set(self.sources)
             missing = set(self.sources) - set(weights)
@@ -275,9 +301,10 @@ class FinetuneDataset(_FrameStream):
     def __init__(self, sources: dict[str, str], image_size: int = 128, chunk: int = 8, seed: int = 0,
                  split: str = "train", heldout_fraction: float = 0.05,
                  task_ratio: dict[str, float] | None = None, instructions: list[str] | None = None,
-                 shuffle_buffer: int = 2048, rank: int = 0, world_size: int = 1) -> None:
+                 shuffle_buffer: int = 2048, rank: int = 0, world_size: int = 1,
+                 decode_cache_mb: float = 0.0) -> None:
         super().__init__(sources, image_size, seed, split, heldout_fraction, shuffle_buffer,
-                         rank, world_size)
+                         rank, world_size, decode_cache_mb)
         if chunk < 1:
             raise ValueError(f"chunk must be >= 1, got {chunk}")
         for instr, r in (task_ratio or {}).items():

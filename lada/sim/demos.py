@@ -43,7 +43,7 @@ class DemoConfig:
     jpeg_quality: int = 95
     episodes_per_shard: int = 64
     seed: int = 1000                    # demo idx uses seed + idx (evaluation uses init states, seed 7)
-    max_steps: int | None = None        # default: the task protocol's max_steps
+    max_steps: int | None = None        # default: the task's demonstration horizon (horizon())
     reflections: bool = True            # render options (lada.sim.render.RenderConfig); the eval
     shadows: bool = True                # protocol must use the same ones (params `render`)
     multisample: bool = True
@@ -125,7 +125,7 @@ def frames_path(out: Path, task: TaskSpec, idx: int, cfg: DemoConfig) -> Path:
     (size, reflections, shadows, multisampling, wrist, stride), so a resumed run never reuses frames
     rendered with other options; the recorded states (no pixels) are shared by all of them."""
     tag = (f"{cfg.image_size}px-refl{int(cfg.reflections)}-shadow{int(cfg.shadows)}-msaa{int(cfg.multisample)}"
-           f"-wrist{int(cfg.wrist)}-stride{cfg.frame_stride}")
+           f"-wrist{int(cfg.wrist)}-stride{cfg.frame_stride}-nocoll")     # collision geoms hidden (render.py)
     return out / "frames" / tag / task.name / f"{idx:03d}.npz"
 
 
@@ -153,6 +153,14 @@ def _reset(env: Any, idx: int, seed: int) -> None:
 
 def env_num_inits(env: Any) -> int:
     return int(getattr(env, "num_inits", None) or len(getattr(env, "init_states")))
+
+
+def horizon(task: TaskSpec, max_steps: int | None = None) -> int:
+    """Step limit of a demonstration: ``max_steps`` if given, else the task's demonstration horizon
+    (MimicGen: 400, ThreePieceAssembly 500) where it has one, else its evaluation protocol's."""
+    if max_steps:
+        return int(max_steps)
+    return int(task.extra.get("demo_horizon") or task.protocol.max_steps)
 
 
 def run_expert(env: Any, expert: Any, task: TaskSpec, max_steps: int) -> dict[str, np.ndarray] | None:
@@ -186,7 +194,7 @@ def _record_job(job: tuple[TaskSpec, int, DemoConfig, str]) -> tuple[str, int, b
     _reset(env, idx, cfg.seed)
     scene = env.get_scene() if hasattr(env, "get_scene") else np.zeros(0)
     try:
-        ep = run_expert(env, make_expert(task), task, cfg.max_steps or task.protocol.max_steps)
+        ep = run_expert(env, make_expert(task), task, horizon(task, cfg.max_steps))
         reason = "no success within max_steps"
     except Exception as e:          # an unstable episode is a failed demo, not a failed run
         ep, reason = None, f"{type(e).__name__}: {e}"
@@ -338,7 +346,7 @@ def _report_job(job: tuple[TaskSpec, list[int], int | None]) -> tuple[int, list[
     for i in inits:
         env.reset(i)
         try:
-            res.append(run_expert(env, expert, task, max_steps or task.protocol.max_steps) is not None)
+            res.append(run_expert(env, expert, task, horizon(task, max_steps)) is not None)
         except Exception:
             res.append(False)
     return task.task_id, res

@@ -4,6 +4,11 @@ robosuite's own camera observation is rendered one physics substep *before* the 
 so frames rendered from saved states would not match frames seen at evaluation time if the two
 used different paths. Everything in LaDA that produces a pixel goes through :class:`SceneRenderer`.
 
+Collision geoms (MuJoCo geom group 0) are not drawn: robosuite's camera observations hide them
+(``render_collision_mesh=False``, its default) and show the visual meshes (group 1), and so do the
+LIBERO datasets rendered through robosuite. Drawing both was also ~20 % slower on a LIBERO scene
+(67 vs 54 ms a 128² frame on the 2-core CPU, llvmpipe).
+
 Orientation: robosuite's raw camera observation (OpenGL convention, bottom row first) is rotated
 180 degrees by the LIBERO evaluation protocol before the policy sees it. ``mujoco.Renderer``
 already returns rows top-first (the vertical flip), so the remaining half of that rotation is a
@@ -52,6 +57,16 @@ class RenderConfig:
         if unknown:
             raise TypeError(f"unknown render options {unknown}; known: {sorted(known)}")
         return cls(**options)
+
+
+def scene_option() -> Any:
+    """The ``mujoco.MjvOption`` of every LaDA frame: robosuite's camera view (collision geoms hidden)."""
+    import mujoco
+
+    opt = mujoco.MjvOption()
+    opt.geomgroup[0] = 0            # robosuite: geomgroup[0] = render_collision_mesh (False)
+    opt.geomgroup[1] = 1            # robosuite: geomgroup[1] = render_visual_mesh (True)
+    return opt
 
 
 def to_policy_view(frame: np.ndarray) -> np.ndarray:
@@ -104,6 +119,7 @@ class SceneRenderer:
         self.cfg = cfg
         self._renderer: Any = None
         self.renders = 0                 # frames rendered (for benchmarks)
+        self._option = scene_option()
         import mujoco
 
         for cam in cfg.cameras:
@@ -132,7 +148,7 @@ class SceneRenderer:
         r = self._get()
         out: dict[str, np.ndarray] = {}
         for cam in self.cfg.cameras:
-            r.update_scene(data, camera=cam)
+            r.update_scene(data, camera=cam, scene_option=self._option)
             # Scene flags are read by mjr_render; set them after update_scene on every call.
             r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(self.cfg.reflections)
             r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = int(self.cfg.shadows)

@@ -350,16 +350,12 @@ def evaluate_all(requests: list[EvalRequest], protocol: EvalProtocol | dict | No
         part_dir.mkdir(parents=True, exist_ok=True)
         parts[req.name] = str(part_dir)
         done = {tuple(r[k] for k in KEY) for r in read_records(out)}
-        for task in req.tasks:
-            proto = _protocol_for(task, protocol)
-            idx = list(range(task.num_inits)) if req.inits is None else list(req.inits)
-            bad = [i for i in idx if not 0 <= i < task.num_inits]
-            if bad:
-                raise IndexError(f"{task.suite} task {task.task_id}: init indices {bad} outside [0, {task.num_inits})")
+        for task, proto, idx in _episodes(req, protocol):
             for rank, i in enumerate(idx):
                 if (task.suite, task.task_id, i, proto.seed) not in done:
                     jobs.append((req.name, task, i, proto, bool(req.video_dir) and rank < videos_per_task))
-    jobs.sort(key=lambda j: (j[1].suite, j[1].task_id, names.index(j[0]), j[2]))   # stable per task
+    order = {n: k for k, n in enumerate(names)}
+    jobs.sort(key=lambda j: (j[1].suite, j[1].task_id, order[j[0]], j[2]))   # stable per task
     factories = {r.name: r.policy_factory for r in requests}
     vdirs = {r.name: (str(r.video_dir) if r.video_dir else None) for r in requests}
     if jobs and workers == 0:
@@ -381,11 +377,22 @@ def _merge(req: EvalRequest, protocol: EvalProtocol | dict | None) -> dict[str, 
     _write_records(out, all_records)          # merge parts into the one file, then drop the parts
     for f in Path(str(out) + ".parts").glob("*.parquet"):
         f.unlink()
-    inits = req.inits
-    wanted = {(t.suite, t.task_id, i, _protocol_for(t, protocol).seed)
-              for t in req.tasks for i in (range(t.num_inits) if inits is None else inits)}
+    episodes = _episodes(req, protocol)
+    wanted = {(t.suite, t.task_id, i, proto.seed) for t, proto, idx in episodes for i in idx}
     records = [r for r in all_records if tuple(r[k] for k in KEY) in wanted]
-    return summarize(records, protocol={t.suite: asdict(_protocol_for(t, protocol)) for t in req.tasks})
+    return summarize(records, protocol={t.suite: asdict(proto) for t, proto, _ in episodes})
+
+
+def _episodes(req: EvalRequest, protocol: EvalProtocol | dict | None) -> list[tuple[TaskSpec, EvalProtocol, list[int]]]:
+    """(task, its protocol, its init indices) for each task of a request; bad indices raise."""
+    out = []
+    for task in req.tasks:
+        idx = list(range(task.num_inits)) if req.inits is None else list(req.inits)
+        bad = [i for i in idx if not 0 <= i < task.num_inits]
+        if bad:
+            raise IndexError(f"{task.suite} task {task.task_id}: init indices {bad} outside [0, {task.num_inits})")
+        out.append((task, _protocol_for(task, protocol), idx))
+    return out
 
 
 def _run_pool(factories: dict[str, Callable[[], Policy]], jobs: list[tuple], workers: int,

@@ -140,6 +140,7 @@ class RunConfig:
     deterministic: bool = False     # torch.use_deterministic_algorithms (CPU resume exactness)
     bf16: bool = True               # bf16 autocast, on CUDA only
     num_workers: int = 0
+    decode_cache_mb: float = 1024.0  # decoded training images kept in memory (lada.data.frames); 0 = off
 
     def _validate_run(self) -> None:
         for name, sub in (("optim", OptimConfig), ("augment", AugmentConfig)):
@@ -156,6 +157,8 @@ class RunConfig:
                 raise ValueError(f"{k} must be a positive integer, got {getattr(self, k)}")
         if self.num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
+        if self.decode_cache_mb < 0:
+            raise ValueError(f"decode_cache_mb must be >= 0, got {self.decode_cache_mb}")
         for name, path in dict(self.sources).items():
             if not isinstance(path, str) or not path:
                 raise ValueError(f"sources.{name} must be a directory path, got {path!r}")

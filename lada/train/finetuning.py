@@ -88,7 +88,7 @@ def build_datasets(cfg: FinetuneConfig, image_size: int, info: D.DistInfo) -> tu
     common = dict(sources=dict(cfg.sources), image_size=image_size, chunk=cfg.model.chunk, seed=cfg.seed,
                   heldout_fraction=cfg.heldout_fraction, task_ratio=ratio, rank=info.rank, world_size=info.world_size,
                   instructions=list(cfg.instructions) if cfg.instructions else None)
-    return FinetuneDataset(split="train", **common), FinetuneDataset(split="heldout", **common)
+    return FinetuneDataset(split="train", decode_cache_mb=cfg.decode_cache_mb, **common), FinetuneDataset(split="heldout", **common)
 
 
 @torch.no_grad()

@@ -41,7 +41,7 @@ def build_datasets(cfg: PretrainConfig, image_size: int, info: D.DistInfo) -> tu
     common = dict(sources=dict(cfg.sources), weights=dict(cfg.source_weights) or None, image_size=image_size,
                   seed=cfg.seed, shuffle_buffer=cfg.shuffle_buffer, heldout_fraction=cfg.heldout_fraction,
                   rank=info.rank, world_size=info.world_size)
-    return PretrainDataset(split="train", **common), PretrainDataset(split="heldout", **common)
+    return PretrainDataset(split="train", decode_cache_mb=cfg.decode_cache_mb, **common), PretrainDataset(split="heldout", **common)
 
 
 @torch.no_grad()

@@ -100,7 +100,7 @@ def coffee_machine_xml() -> str:
 
 
 def pod_xml() -> str:
-    g = (f'<geom name="pod" type="cylinder" pos="0 0 {POD_H / 2}" size="{POD_R} {POD_H / 2}" '
+    g = (f'<geom name="shell" type="cylinder" pos="0 0 {POD_H / 2}" size="{POD_R} {POD_H / 2}" '
          f'rgba="0.6 0.35 0.15 1" density="500" friction="1.2 0.005 0.0001" solref="0.001 1" solimp="0.998 0.998 0.001" group="0"/>')
     return _doc(g, "", POD_H, POD_R)
 
@@ -166,6 +166,8 @@ def xml_object(xml: str, name: str, fixed: bool) -> Any:
         with os.fdopen(fd, "w") as f:
             f.write(xml)
         joints = [dict(j) for j in FIXTURE_JOINTS] if fixed else [dict(type="free", damping="0.0005")]
-        return MujocoXMLObject(path, name=name, joints=joints, obj_type="all", duplicate_collision_geoms=False)
+        # robosuite's idiom: each geom collides in group 0 and is drawn by a group-1 copy (no contact,
+        # mass 1e-8), since robosuite cameras hide group 0 (lada.sim.render.scene_option)
+        return MujocoXMLObject(path, name=name, joints=joints, obj_type="all", duplicate_collision_geoms=True)
     finally:
         os.unlink(path)
