@@ -132,9 +132,18 @@ class GitInfo:
         return self.commit[:7]
 
 
+# Tracked files that a `dvc repro` itself rewrites while it runs: the lock file, the .gitignore files
+# DVC keeps next to its outputs, and the stages' git-tracked outputs (metrics, curves, tables, figures).
+# A change to them does not make the source differ from the commit.
+def _pipeline_written(path: str) -> bool:
+    return path == "dvc.lock" or path.endswith(".gitignore") or path.startswith("reports/")
+
+
 def git_info(root: str | os.PathLike[str] | None = None) -> GitInfo:
-    """HEAD's commit and whether tracked files are modified (untracked files do not count: DVC outputs
-    and caches live untracked in the workspace)."""
+    """HEAD's commit and whether tracked files are modified. Untracked files do not count (DVC outputs
+    and caches live untracked in the workspace), nor do the files a running `dvc repro` rewrites
+    (``dvc.lock``, DVC's ``.gitignore`` files, ``reports/``): otherwise every stage after the first
+    of a clean-tree repro would be tagged dirty."""
     cwd = Path(root) if root is not None else repo_root()
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True,
@@ -143,7 +152,8 @@ def git_info(root: str | os.PathLike[str] | None = None) -> GitInfo:
                                 capture_output=True, text=True, timeout=10, check=True).stdout
     except (subprocess.SubprocessError, FileNotFoundError):
         return GitInfo("unknown", False)
-    return GitInfo(commit, bool(status.strip()))
+    paths = [line[3:].split(" -> ")[-1].strip('"') for line in status.splitlines() if line.strip()]
+    return GitInfo(commit, any(not _pipeline_written(p) for p in paths))
 
 
 def dvc_experiment() -> str | None:

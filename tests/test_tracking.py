@@ -63,6 +63,30 @@ def test_params_hash_is_order_independent_and_selects_keys(tmp_path, monkeypatch
     assert p == {"seed": 5, "model": {"dim": 768, "depth": 2}}
 
 
+def test_git_dirty_ignores_what_a_running_repro_rewrites(tmp_path):
+    def git(*args):
+        subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)
+
+    git("init", "-q")
+    git("config", "user.email", "t@example.com")
+    git("config", "user.name", "t")
+    for f in ("dvc.lock", "data/.gitignore", "reports/metrics/a.json", "lada/x.py", "params.yaml"):
+        (tmp_path / f).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / f).write_text("0\n")
+    git("add", "-A")
+    git("commit", "-q", "-m", "init")
+    assert P.git_info(tmp_path).dirty is False
+    for f in ("dvc.lock", "data/.gitignore", "reports/metrics/a.json"):       # what dvc repro writes
+        (tmp_path / f).write_text("1\n")
+    (tmp_path / "untracked.txt").write_text("new\n")
+    info = P.git_info(tmp_path)
+    assert info.dirty is False and len(info.commit) == 40
+    for f in ("lada/x.py", "params.yaml"):                                    # a source or a param
+        (tmp_path / f).write_text("1\n")
+        assert P.git_info(tmp_path).dirty is True
+        git("checkout", "--", f)
+
+
 def test_unreachable_http_store_fails_at_start_before_compute(monkeypatch):
     port = _free_port()            # nothing listens there
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"http://127.0.0.1:{port}")
@@ -204,3 +228,30 @@ def test_step_metrics_are_batched_and_all_reach_the_store_even_when_the_stage_fa
     hist = client.get_metric_history(run.run_id, "grad_norm")
     assert sorted(m.step for m in hist) == list(range(steps))            # the last batch was flushed
     assert client.get_run(run.run_id).info.status == "FAILED"
+
+
+def test_every_stage_command_opens_an_mlflow_run():
+    """Each `lada <stage>` DVC runs is one MLflow run (`stage_run`, directly or through a helper);
+    `serve` and `repro` are drivers, not stages (repro opens the parent run)."""
+    import importlib
+    import inspect
+    import pkgutil
+    import re
+
+    import pipeline.stages as stages
+
+    helpers = {}
+    missing = []
+    for info in pkgutil.iter_modules(stages.__path__):
+        mod = importlib.import_module(f"pipeline.stages.{info.name}")
+        src = inspect.getsource(mod)
+        # module-level helpers that open the run (e.g. train.py's _tracked)
+        helpers[info.name] = {m for m in re.findall(r"^def (\w+)\(", src, re.M)
+                              if "stage_run(" in inspect.getsource(getattr(mod, m))}
+        for name, fn in getattr(mod, "COMMANDS", {}).items():
+            if name in ("serve", "repro"):
+                continue
+            body = inspect.getsource(fn)
+            if "stage_run(" not in body and not any(f"{h}(" in body for h in helpers[info.name]):
+                missing.append(name)
+    assert missing == []

@@ -24,20 +24,22 @@ def embeddings(
     import yaml
 
     from lada.embeddings import embed_with_and_without, plot_tsne
+    from pipeline import tracking
 
     p = yaml.safe_load(params.read_text()) if params and params.is_file() else {}
     heldout = float((p.get("pretrain") or {}).get("heldout_fraction", 0.1))
-    without, with_lada = embed_with_and_without(str(checkpoint), {f.name: str(f) for f in frames}, heldout,
-                                                limit, seed)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.stem}.tmp{out.suffix}")
-    scores = plot_tsne(without, with_lada, str(tmp), seed)
-    os.replace(tmp, out)
-    result = {"n_frames": int(len(with_lada["A"])), **scores}
-    metrics.parent.mkdir(parents=True, exist_ok=True)
-    tmpm = metrics.with_name(f".{metrics.name}.tmp")
-    tmpm.write_text(json.dumps(result, indent=2, sort_keys=True) + "\n")
-    os.replace(tmpm, metrics)
+    run_params = {"pretrain": {"heldout_fraction": heldout}, "embeddings": {"limit": limit, "seed": seed,
+                  "checkpoint": str(checkpoint), "frames": [str(f) for f in frames]}}
+    with tracking.stage_run("embeddings", None, run_params) as run:
+        without, with_lada = embed_with_and_without(str(checkpoint), {f.name: str(f) for f in frames}, heldout,
+                                                    limit, seed)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.with_name(f".{out.stem}.tmp{out.suffix}")
+        scores = plot_tsne(without, with_lada, str(tmp), seed)
+        os.replace(tmp, out)
+        result = {"n_frames": int(len(with_lada["A"])), **scores}
+        run.log_metrics_json(metrics, result)
+        run.log_artifact(out, "figures")
     typer.echo(json.dumps(result))
 
 
