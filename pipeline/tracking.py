@@ -25,6 +25,7 @@ import math
 import os
 import re
 import tempfile
+import time
 import urllib.error
 import urllib.request
 from dataclasses import dataclass, field
@@ -164,7 +165,7 @@ class StageRun:
     curve_path: Path | None = None
     _curve: list[dict[str, float]] = field(default_factory=list, repr=False)
     _pending: list[Any] = field(default_factory=list, repr=False)
-    _last_flush: float = field(default=0.0, repr=False)
+    _last_flush: float = field(default_factory=time.monotonic, repr=False)
     _mlflow_client: Any = field(default=None, repr=False)
 
     def client(self) -> Any:
@@ -173,7 +174,6 @@ class StageRun:
         return self._mlflow_client
 
     def _metrics(self, metrics: Mapping[str, Any], step: int | None) -> tuple[dict[str, float], list[Any]]:
-        import time
         from mlflow.entities import Metric
         vals = numeric_items(metrics)
         ts = int(time.time() * 1000)
@@ -192,20 +192,15 @@ class StageRun:
 
     def log_fn(self, metrics: Mapping[str, Any], step: int) -> None:
         """Step-wise curves: to MLflow (buffered, see the class) and to the curve CSV if any."""
-        import time
         vals, ms = self._metrics(metrics, step)
         self._pending.extend(ms)
-        now = time.monotonic()
-        if not self._last_flush:
-            self._last_flush = now
-        if len(self._pending) >= _METRICS_PER_BATCH or now - self._last_flush >= _FLUSH_SECONDS:
+        if len(self._pending) >= _METRICS_PER_BATCH or time.monotonic() - self._last_flush >= _FLUSH_SECONDS:
             self.flush()
         if self.curve_path is not None:
             self._curve.append({"step": float(step), **vals})
 
     def flush(self) -> None:
         """Send the buffered step-wise metrics."""
-        import time
         pending, self._pending = self._pending, []
         self._last_flush = time.monotonic()
         if pending:
