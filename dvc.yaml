@@ -85,66 +85,110 @@ stages:
             x: step
 
   finetune:                                # MLP action head, L1 on action chunks (CLIP-RT*: its own)
-    matrix:
-      variant: ${variants}
-      benchmark: ${benchmarks}
-    cmd: lada finetune --variant ${item.variant} --benchmark ${item.benchmark}
-    deps:
-      - models/pretrain/${item.variant}
-      - data/labelled
-      - lada/train
-      - lada/model.py
-    params:
-      - model
-      - primitives
-      - finetune.heldout_fraction
-      - finetune.batch_size
-      - finetune.steps
-      - finetune.eval_every
-      - finetune.eval_batches
-      - finetune.optim
-      - finetune.augment
-      - finetune.freeze
-      - finetune.benchmarks.${item.benchmark}
-    outs:
-      - models/finetune/${item.variant}-${item.benchmark}
-    metrics:
-      - reports/metrics/finetune@${item.variant}-${item.benchmark}.json:
-          cache: false
-    plots:
-      - reports/curves/finetune@${item.variant}-${item.benchmark}.csv:
-          cache: false
-          x: step
+    foreach: ${finetune_runs}              # <variant>-<benchmark>: params finetune_runs
+    do:
+      cmd: lada finetune --variant ${item.variant} --benchmark ${item.benchmark}
+      deps:
+        - models/pretrain/${item.variant}
+        - data/labelled
+        - lada/train
+        - lada/model.py
+      params:
+        - model
+        - primitives
+        - finetune.heldout_fraction
+        - finetune.batch_size
+        - finetune.steps
+        - finetune.eval_every
+        - finetune.eval_batches
+        - finetune.optim
+        - finetune.augment
+        - finetune.freeze
+        - finetune.benchmarks.${item.benchmark}
+      outs:
+        - models/finetune/${item.variant}-${item.benchmark}
+      metrics:
+        - reports/metrics/finetune@${item.variant}-${item.benchmark}.json:
+            cache: false
+      plots:
+        - reports/curves/finetune@${item.variant}-${item.benchmark}.csv:
+            cache: false
+            x: step
 
-  finetune_study:                          # fine-tunes of the generalization and multi-task studies
-    matrix:
-      variant: ${study_variants}
-      benchmark: [goal_r0, goal_r20, goal_r50, goal_r100, single_Stack, single_StackThree, single_Threading]
-    cmd: lada finetune --variant ${item.variant} --benchmark ${item.benchmark}
-    deps:
-      - models/pretrain/${item.variant}
-      - data/labelled
-      - lada/train
-      - lada/model.py
-    params:
-      - model
-      - primitives
-      - finetune.heldout_fraction
-      - finetune.batch_size
-      - finetune.steps
-      - finetune.optim
-      - finetune.augment
-      - finetune.freeze
-      - finetune.benchmarks.${item.benchmark}
-    outs:
-      - models/finetune/${item.variant}-${item.benchmark}
-    metrics:
-      - reports/metrics/finetune@${item.variant}-${item.benchmark}.json:
-          cache: false
-    plots:
-      - reports/curves/finetune@${item.variant}-${item.benchmark}.csv:
-          cache: false
-          x: step
+  finetune_study:                          # the studies' fine-tunes: one process per variant runs all seven
+    foreach: ${study_variants}             # (one MLflow run each, finetune@<variant>-<benchmark>), so the
+    do:                                    # 50-step runs do not each pay a process and MLflow start-up
+      cmd: >-
+        lada finetune --variant ${item}
+        --benchmark goal_r0,goal_r20,goal_r50,goal_r100,single_Stack,single_StackThree,single_Threading
+      deps:
+        - models/pretrain/${item}
+        - data/labelled
+        - lada/train
+        - lada/model.py
+      params:
+        - model
+        - primitives
+        - finetune.heldout_fraction
+        - finetune.batch_size
+        - finetune.steps
+        - finetune.eval_every
+        - finetune.eval_batches
+        - finetune.optim
+        - finetune.augment
+        - finetune.freeze
+        - finetune.benchmarks.goal_r0
+        - finetune.benchmarks.goal_r20
+        - finetune.benchmarks.goal_r50
+        - finetune.benchmarks.goal_r100
+        - finetune.benchmarks.single_Stack
+        - finetune.benchmarks.single_StackThree
+        - finetune.benchmarks.single_Threading
+      outs:
+        - models/finetune/${item}-goal_r0
+        - models/finetune/${item}-goal_r20
+        - models/finetune/${item}-goal_r50
+        - models/finetune/${item}-goal_r100
+        - models/finetune/${item}-single_Stack
+        - models/finetune/${item}-single_StackThree
+        - models/finetune/${item}-single_Threading
+      metrics:
+        - reports/metrics/finetune@${item}-goal_r0.json:
+            cache: false
+        - reports/metrics/finetune@${item}-goal_r20.json:
+            cache: false
+        - reports/metrics/finetune@${item}-goal_r50.json:
+            cache: false
+        - reports/metrics/finetune@${item}-goal_r100.json:
+            cache: false
+        - reports/metrics/finetune@${item}-single_Stack.json:
+            cache: false
+        - reports/metrics/finetune@${item}-single_StackThree.json:
+            cache: false
+        - reports/metrics/finetune@${item}-single_Threading.json:
+            cache: false
+      plots:
+        - reports/curves/finetune@${item}-goal_r0.csv:
+            cache: false
+            x: step
+        - reports/curves/finetune@${item}-goal_r20.csv:
+            cache: false
+            x: step
+        - reports/curves/finetune@${item}-goal_r50.csv:
+            cache: false
+            x: step
+        - reports/curves/finetune@${item}-goal_r100.csv:
+            cache: false
+            x: step
+        - reports/curves/finetune@${item}-single_Stack.csv:
+            cache: false
+            x: step
+        - reports/curves/finetune@${item}-single_StackThree.csv:
+            cache: false
+            x: step
+        - reports/curves/finetune@${item}-single_Threading.csv:
+            cache: false
+            x: step
 
   eval_libero:                             # Table 1 and Table 3 rows
     foreach: ${variants}
@@ -166,8 +210,8 @@ stages:
         - reports/metrics/eval_libero@${item}.json:
             cache: false
 
-  eval_mimicgen:                           # Table 2 rows; every fine-tuned variant, as the ablations flow runs them
-    foreach: ${variants}
+  eval_mimicgen:                           # Table 2 rows: params mimicgen_variants
+    foreach: ${mimicgen_variants}
     do:
       cmd: >-
         lada eval --benchmark mimicgen --variant ${item} --checkpoint models/finetune/${item}-mimicgen/model.pt
@@ -259,6 +303,8 @@ stages:
       - lada/reported.py
     params:
       - profile
+      - variants
+      - mimicgen_variants
     outs:
       - reports/tables:
           cache: false

@@ -89,7 +89,8 @@ pretrain:                        # lada.train.PretrainConfig; corpus = libero_90
     ThreePieceAssembly_D1: data/labelled/ThreePieceAssembly_D1
   heldout_fraction: 0.15
   batch_size: 32
-  steps: 200
+  steps: 300                     # LaDA held-out translation accuracy in one 400-step run: 0.16 at step
+                                 # 200, 0.24 at 300, 0.27 at 400 (majority 0.094); 200 steps ended at 0.18
   temperature: 0.07
   lam: 1.0
   eval_every: 100
@@ -183,6 +184,15 @@ multitask:                       # MimicGen single- vs multi-task (paper's multi
   tasks: {Stack: Stack_D0, StackThree: StackThree_D0, Threading: Threading_D0}
 
 # ---- the sweep ---------------------------------------------------------------------------------------
-variants: [lada, no_scl, no_aw, clip_rt]
+variants: [lada, no_scl, no_aw, clip_rt]   # pretrain@<v>, eval_libero@<v>: Table 1 and the ablation Table 3
 benchmarks: [libero, mimicgen]
+mimicgen_variants: [lada, clip_rt]          # eval_mimicgen@<v>: the rows Table 2 reports (the paper ablates on
+                                            # LIBERO only); paper.yaml: all four. ~250 s less in this profile
+finetune_runs:                   # finetune@<variant>-<benchmark>: every variant on LIBERO, mimicgen_variants
+  lada-libero: {variant: lada, benchmark: libero}           # on MimicGen (tests/test_flows.py
+  no_scl-libero: {variant: no_scl, benchmark: libero}       # checks the three lists agree)
+  no_aw-libero: {variant: no_aw, benchmark: libero}
+  clip_rt-libero: {variant: clip_rt, benchmark: libero}
+  lada-mimicgen: {variant: lada, benchmark: mimicgen}
+  clip_rt-mimicgen: {variant: clip_rt, benchmark: mimicgen}
 study_variants: [lada, clip_rt]  # compared in the generalization and multi-task studies

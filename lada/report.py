@@ -259,12 +259,14 @@ def _atomic_write(path: Path, data: str | bytes) -> None:
     os.replace(tmp, path)
 
 
-def build_tables(metrics: Sequence[Mapping[str, Any]],
-                 variants: Sequence[str] = DEFAULT_VARIANTS) -> dict[str, tuple[str, str]]:
-    """``{"libero"|"mimicgen"|"ablation": (markdown, latex)}``."""
+def build_tables(metrics: Sequence[Mapping[str, Any]], variants: Sequence[str] = DEFAULT_VARIANTS,
+                 table_variants: Mapping[str, Sequence[str]] | None = None) -> dict[str, tuple[str, str]]:
+    """``{"libero"|"mimicgen"|"ablation": (markdown, latex)}``. ``table_variants``: the measured
+    rows of one table where they differ from ``variants`` (the default profile evaluates only
+    LaDA and CLIP-RT* on MimicGen, the rows the paper's Table 2 reports)."""
     out = {}
     for name, spec in TABLES.items():
-        vs = ABLATION_VARIANTS if name == "ablation" else variants
+        vs = (table_variants or {}).get(name) or (ABLATION_VARIANTS if name == "ablation" else variants)
         rows = measured_rows(metrics, spec.benchmark, spec.suites, vs)
         if name == "ablation":
             rows = [r for r in rows if r.variant in ABLATION_VARIANTS]
@@ -273,10 +275,11 @@ def build_tables(metrics: Sequence[Mapping[str, Any]],
 
 
 def write_tables(metrics: Sequence[Mapping[str, Any]], out_dir: str | os.PathLike[str],
-                 variants: Sequence[str] = DEFAULT_VARIANTS) -> list[Path]:
+                 variants: Sequence[str] = DEFAULT_VARIANTS,
+                 table_variants: Mapping[str, Sequence[str]] | None = None) -> list[Path]:
     """``<out_dir>/tables/{libero,mimicgen,ablation}.{md,tex}``; returns the paths written."""
     paths = []
-    for name, (md, tex) in build_tables(metrics, variants).items():
+    for name, (md, tex) in build_tables(metrics, variants, table_variants).items():
         for ext, text in (("md", md), ("tex", tex)):
             p = Path(out_dir) / "tables" / f"{name}.{ext}"
             _atomic_write(p, text)

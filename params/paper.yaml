@@ -271,6 +271,20 @@ variants:
 benchmarks:
 - libero
 - mimicgen
+mimicgen_variants:
+- lada
+- no_scl
+- no_aw
+- clip_rt
+finetune_runs:
+  lada-libero: {variant: lada, benchmark: libero}
+  no_scl-libero: {variant: no_scl, benchmark: libero}
+  no_aw-libero: {variant: no_aw, benchmark: libero}
+  clip_rt-libero: {variant: clip_rt, benchmark: libero}
+  lada-mimicgen: {variant: lada, benchmark: mimicgen}
+  no_scl-mimicgen: {variant: no_scl, benchmark: mimicgen}
+  no_aw-mimicgen: {variant: no_aw, benchmark: mimicgen}
+  clip_rt-mimicgen: {variant: clip_rt, benchmark: mimicgen}
 study_variants:
 - lada
 - clip_rt

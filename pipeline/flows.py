@@ -34,11 +34,16 @@ DEFAULT_BENCHMARKS = ["libero", "mimicgen"]
 EVAL_RETRIES = 2                 # a crashed eval shard is retried; the evaluator resumes from its saved shards
 
 
-def stage_names(variants: list[str], benchmarks: list[str]) -> list[str]:
-    """The stages an ablation sweep runs, named as ``dvc.yaml``'s foreach/matrix expand them."""
+def stage_names(variants: list[str], benchmarks: list[str], params: dict[str, Any] | None = None) -> list[str]:
+    """The stages an ablation sweep runs, named as ``dvc.yaml``'s foreach expands them: for each
+    variant ``pretrain@v``, and for each benchmark that evaluates it ``finetune@v-b`` and ``eval_b@v``.
+    A benchmark evaluates the variants of params ``<benchmark>_variants`` where that key exists
+    (the default profile: ``mimicgen_variants``), else every variant."""
+    params = params or {}
     names = [f"pretrain@{v}" for v in variants]
-    names += [f"finetune@{v}-{b}" for v in variants for b in benchmarks]
-    names += [f"eval_{b}@{v}" for v in variants for b in benchmarks]
+    pairs = [(v, b) for b in benchmarks for v in variants if v in (params.get(f"{b}_variants") or variants)]
+    names += [f"finetune@{v}-{b}" for v, b in pairs]
+    names += [f"eval_{b}@{v}" for v, b in pairs]
     return names
 
 
@@ -132,7 +137,9 @@ def ablations(variants: list[str] | None = None, benchmarks: list[str] | None = 
     the DAG allows, then ``dvc commit`` them.
 
     variants / benchmarks: default ``params.yaml``'s ``variants`` / ``benchmarks`` (else all four
-    variants and both benchmarks). seeds: extra seeds run first with ``LADA_SEED=<seed>`` (recorded
+    variants and both benchmarks); with the default variants a benchmark runs only those of params
+    ``<benchmark>_variants`` where given (as ``dvc.yaml`` does), with named variants every pair
+    must be a stage of ``dvc.yaml``. seeds: extra seeds run first with ``LADA_SEED=<seed>`` (recorded
     in MLflow and copied to ``reports/seeds/<seed>/``, not committed); the params seed runs last and
     is the one DVC records. params_file: an overlay (e.g. ``params/paper.yaml``) passed to the stages
     as ``LADA_PARAMS_OVERLAY``; its results are not ``dvc commit``-ed (dvc.lock records params.yaml). force: run stages even if ``dvc status`` says they are up to date.
@@ -141,13 +148,16 @@ def ablations(variants: list[str] | None = None, benchmarks: list[str] | None = 
     logger = get_run_logger()
     root = Path(project_dir).resolve()
     params = load_params(root / "params.yaml", overlay=params_file)
+    asked = variants
     variants = list(variants or params.get("variants") or DEFAULT_VARIANTS)
     benchmarks = list(benchmarks or params.get("benchmarks") or DEFAULT_BENCHMARKS)
     stages = load_stages(root / "dvc.yaml", params)
-    names = stage_names(variants, benchmarks)
+    # variants asked for by name run on every benchmark asked for; the default sweep is the DAG's own
+    names = stage_names(variants, benchmarks, None if asked else params)
     missing = [n for n in names if n not in stages]
     if missing:
-        raise KeyError(f"{root / 'dvc.yaml'} has no stage(s) {missing}; it defines {sorted(stages)}")
+        raise KeyError(f"{root / 'dvc.yaml'} has no stage(s) {missing} (params finetune_runs and "
+                       f"<benchmark>_variants list what the DAG runs); it defines {sorted(stages)}")
     plan = _topological(stages, names)
     outside = sorted(set().union(*(upstream(stages, n) for n in plan)) - set(plan))
     env: dict[str, str] = {"LADA_ROOT": str(root)}

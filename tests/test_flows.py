@@ -194,8 +194,9 @@ def test_served_ablations_deployment_runs_stages_and_dvc_commits(tmp_path):
 
 def test_real_dvc_yaml_defines_every_stage_of_the_default_ablation_sweep():
     """`prefect deployment run ablations/ablations` with the default params plans
-    pretrain@v -> finetune@v-b -> eval_b@v for every variant x benchmark: each must be a stage of the
-    real dvc.yaml (eval_mimicgen once covered only the study variants, and the default sweep failed)."""
+    pretrain@v -> finetune@v-b -> eval_b@v for every variant x benchmark that the DAG evaluates it
+    on: each must be a stage of the real dvc.yaml (eval_mimicgen once covered only the study
+    variants, and the default sweep failed)."""
     from pipeline.dvcfile import load_stages
     from pipeline.flows import stage_names
     from pipeline.params import load_params
@@ -203,6 +204,33 @@ def test_real_dvc_yaml_defines_every_stage_of_the_default_ablation_sweep():
     root = Path(__file__).resolve().parents[1]
     params = load_params(root / "params.yaml")
     stages = load_stages(root / "dvc.yaml", params)
-    names = stage_names(params["variants"], params["benchmarks"])
-    assert len(names) == len(params["variants"]) * (1 + 2 * len(params["benchmarks"]))
+    names = stage_names(params["variants"], params["benchmarks"], params)
+    pairs = len(params["variants"]) + len(params["mimicgen_variants"])
+    assert len(names) == len(params["variants"]) + 2 * pairs
     assert [n for n in names if n not in stages] == []
+    from dvc.repo import Repo
+    with Repo(str(root)) as repo:                      # our expansion of the real dvc.yaml is DVC's
+        theirs = {s.name: s for s in repo.index.stages}
+    assert sorted(stages) == sorted(theirs)
+    assert all(sorted(o.path for o in stages[n].outs) == sorted(str(o.def_path) for o in theirs[n].outs) for n in stages)
+    assert upstream(stages, "finetune@clip_rt-mimicgen") == {"pretrain@clip_rt", "label"}
+    assert "finetune@no_aw-mimicgen" not in stages and "eval_mimicgen@no_aw" not in stages    # LIBERO-only ablation
+    # one study stage per variant writes its seven fine-tunes, which the study evaluations read
+    assert len([o for o in stages["finetune_study@lada"].outs if o.path.startswith("models/finetune/lada-")]) == 7
+    assert upstream(stages, "finetune_study@lada") == {"pretrain@lada", "label"}
+    assert upstream(stages, "eval_generalization@lada") == {"finetune_study@lada"}
+    assert upstream(stages, "mimicgen_multitask@clip_rt") == {"finetune_study@clip_rt", "eval_mimicgen@clip_rt"}
+    # naming a variant the DAG does not evaluate on MimicGen plans a stage that does not exist: the flow refuses it
+    assert "eval_mimicgen@no_scl" in stage_names(["no_scl"], ["mimicgen"]) and "eval_mimicgen@no_scl" not in stages
+
+
+@pytest.mark.parametrize("name", ["params.yaml", "params/paper.yaml"])
+def test_finetune_runs_agree_with_the_variant_lists(name):
+    """finetune@<v>-<b> (params finetune_runs) exists exactly for the pairs the eval stages read:
+    every variant on LIBERO (eval_libero over `variants`), `mimicgen_variants` on MimicGen."""
+    import yaml
+    p = yaml.safe_load((Path(__file__).resolve().parents[1] / name).read_text())
+    want = {f"{v}-libero" for v in p["variants"]} | {f"{v}-mimicgen" for v in p["mimicgen_variants"]}
+    assert set(p["finetune_runs"]) == want
+    assert all(k == f"{r['variant']}-{r['benchmark']}" for k, r in p["finetune_runs"].items())
+    assert set(p["mimicgen_variants"]) <= set(p["variants"]) and set(p["study_variants"]) <= set(p["mimicgen_variants"])

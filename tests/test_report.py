@@ -99,6 +99,10 @@ def test_tables_put_measured_rows_beside_reported_and_dash_missing():
     assert [re.match(r"\| \*\*(.+?)\*\*", ln).group(1) for ln in ours] == ["w/o SCL", "w/o AW", "LaDA"]
     mg_md, _ = tables["mimicgen"]
     assert mg_md.count("measured · not run") == 4 and "| Phoenix | reported | 94 | 48 |" in mg_md
+    # the default profile evaluates two variants on MimicGen: Table 2 shows those rows only
+    mg2, _ = Rp.build_tables(metrics, ("lada", "no_scl", "no_aw", "clip_rt"), {"mimicgen": ("lada", "clip_rt")})["mimicgen"]
+    assert mg2.count("measured · not run") == 2 and "w/o SCL" not in mg2 and "CLIP-RT\\*" in mg2
+    assert Rp.build_tables(metrics, ("lada", "no_scl", "no_aw", "clip_rt"), {"mimicgen": ("lada",)})["libero"] == tables["libero"]
 
 
 def _check_latex(tex: str, ncols: int) -> None:

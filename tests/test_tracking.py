@@ -245,9 +245,16 @@ def test_every_stage_command_opens_an_mlflow_run():
     for info in pkgutil.iter_modules(stages.__path__):
         mod = importlib.import_module(f"pipeline.stages.{info.name}")
         src = inspect.getsource(mod)
-        # module-level helpers that open the run (e.g. train.py's _tracked)
-        helpers[info.name] = {m for m in re.findall(r"^def (\w+)\(", src, re.M)
-                              if "stage_run(" in inspect.getsource(getattr(mod, m))}
+        # module-level helpers that open the run (train.py's _tracked), or call one that does
+        # (train.py's _finetune_one), to a fixed point
+        bodies = {m: inspect.getsource(getattr(mod, m)) for m in re.findall(r"^def (\w+)\(", src, re.M)}
+        found = {m for m, b in bodies.items() if "stage_run(" in b}
+        while True:
+            more = {m for m, b in bodies.items() if m not in found and any(f"{h}(" in b for h in found)}
+            if not more:
+                break
+            found |= more
+        helpers[info.name] = found
         for name, fn in getattr(mod, "COMMANDS", {}).items():
             if name in ("serve", "repro"):
                 continue

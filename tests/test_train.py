@@ -241,3 +241,36 @@ def test_stages_train_from_frames_directories(tmp_path):
                    out=tmp_path / "ft", metrics=tmp_path / "m" / "ft2.json", resume=True, log_every=1)
     again = json.loads((tmp_path / "m" / "ft2.json").read_text())
     assert again["heldout"] == f["heldout"] and again["train"]["L1"] == f["train"]["L1"]
+
+
+def test_finetune_stage_runs_several_benchmarks_in_one_process(tmp_path, monkeypatch):
+    """`lada finetune --benchmark a,b` (the finetune_study@<v> stages): each benchmark is its own
+    run with its own folder and metrics JSON, as if run alone; bad names fail before any training."""
+    import json
+
+    import typer
+    import yaml
+
+    from pipeline.stages import train as stage
+    from train_fixtures import write_frames
+    write_frames(tmp_path / "frames", episodes=6, steps=5)
+    src = {"fixture": str(tmp_path / "frames")}
+    run = dict(batch_size=4, steps=2, eval_every=100, eval_batches=1, checkpoint_every=100, heldout_fraction=0.3,
+               optim={"warmup_steps": 1})
+    params = {"model": {"chunk": 4}, "primitives": {},
+              "finetune": dict(run, benchmarks={"a": {"sources": src, "chunk": 3}, "b": {"sources": src, "chunk": 2}},
+                               freeze="text", augment={"enabled": False})}
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
+    monkeypatch.chdir(tmp_path)
+    kw = dict(variant="scratch", params=tmp_path / "params.yaml", pretrained=None, resume=False, log_every=100)
+    with pytest.raises(typer.BadParameter, match=r"\['c'\].*has \['a', 'b'\]"):
+        stage.finetune(benchmark="a,c", out=None, metrics=None, **kw)
+    with pytest.raises(typer.BadParameter, match="single --benchmark"):
+        stage.finetune(benchmark="a,b", out=tmp_path / "x", metrics=None, **kw)
+    assert not (tmp_path / "models").exists()
+    stage.finetune(benchmark="a,b", out=None, metrics=None, **kw)
+    for name, chunk in (("a", 3), ("b", 2)):
+        m = json.loads((tmp_path / "reports/metrics" / f"finetune@scratch-{name}.json").read_text())
+        assert m["heldout"]["chunk_positions"] == chunk and m["steps"] == 2
+        ck = torch.load(tmp_path / "models/finetune" / f"scratch-{name}" / "model.pt", weights_only=True)
+        assert ck["config"]["model"]["chunk"] == chunk

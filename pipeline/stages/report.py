@@ -23,9 +23,11 @@ def tables(
 
     params = load_params() if (repo_root() / "params.yaml").exists() else {}
     vs = tuple(variants or params.get("variants") or Rp.DEFAULT_VARIANTS)
+    # Table 2's measured rows: the variants the DAG evaluates on MimicGen (params mimicgen_variants)
+    per_table = {"mimicgen": tuple(params["mimicgen_variants"])} if params.get("mimicgen_variants") and not variants else None
     with tracking.stage_run("tables", None, params, keys=[]) as run:
         metrics = Rp.load_metrics(metrics_dir) if metrics_dir.exists() else []
-        written = Rp.write_tables(metrics, out, vs)
+        written = Rp.write_tables(metrics, out, vs, per_table)
         figs = out / "figures"
         written.append(Rp.plot_generalization(metrics, figs / "generalization.png"))
         written.append(Rp.plot_mimicgen_multitask(metrics, figs / "mimicgen_multitask.png"))

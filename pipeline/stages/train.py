@@ -76,7 +76,8 @@ def pretrain(
 
 def finetune(
     variant: str = typer.Option("lada", help="lada | no_scl | no_aw | clip_rt | scratch (no pretraining)"),
-    benchmark: str = typer.Option(..., help="a key of params finetune.benchmarks"),
+    benchmark: str = typer.Option(..., help="a key of params finetune.benchmarks, or several joined by commas "
+                                            "(run one after another in this process, one MLflow run each)"),
     params: Path = typer.Option(Path("params.yaml"), help="params file"),
     pretrained: Optional[Path] = typer.Option(None, help="checkpoint (default models/pretrain/<variant>/model.pt)"),
     out: Optional[Path] = typer.Option(None, help="run folder (default models/finetune/<variant>-<benchmark>)"),
@@ -84,15 +85,28 @@ def finetune(
     resume: bool = typer.Option(False, "--resume", help="continue from <out>/checkpoints/last.pt"),
     log_every: int = typer.Option(10, help="print every N steps"),
 ) -> None:
-    """Fine-tune one variant on one benchmark (L1 action chunks; CLIP-RT* for clip_rt)."""
+    """Fine-tune one variant on one benchmark, or on several in turn (L1 action chunks; CLIP-RT* for clip_rt).
+
+    Several benchmarks share one process so that short runs (the studies' 50-step fine-tunes) do
+    not each pay the interpreter, torch and MLflow start-up (~9 s a process on 2 cores)."""
+    p = _read(params)
+    names = [b.strip() for b in benchmark.split(",") if b.strip()]
+    known = sorted((p.get("finetune") or {}).get("benchmarks") or {})
+    unknown = [b for b in names if b not in known]
+    if not names or unknown:
+        raise typer.BadParameter(f"benchmark(s) {unknown or benchmark!r} not in {params}: finetune.benchmarks has {known}")
+    if len(names) > 1 and (out or metrics):
+        raise typer.BadParameter("--out and --metrics name one run: give them with a single --benchmark")
+    for b in names:
+        _finetune_one(p, variant, b, pretrained, out, metrics, resume, log_every)
+
+
+def _finetune_one(p: dict[str, Any], variant: str, benchmark: str, pretrained: Optional[Path], out: Optional[Path],
+                  metrics: Optional[Path], resume: bool, log_every: int) -> None:
     from lada.train import FinetuneConfig
     from lada.train import finetune as run
-    p = _read(params)
     section = dict(p.get("finetune") or {})
-    benchmarks = section.pop("benchmarks", None) or {}
-    if benchmark not in benchmarks:
-        raise typer.BadParameter(f"benchmark {benchmark!r} not in {params}: finetune.benchmarks has {sorted(benchmarks)}")
-    bench = dict(benchmarks[benchmark])
+    bench = dict((section.pop("benchmarks", None) or {})[benchmark])
     model = dict(p.get("model") or {})
     for key in ("chunk", "freeze"):             # fine-tuning's own model keys: section, then benchmark
         for src in (section, bench):
