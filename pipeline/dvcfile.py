@@ -198,17 +198,45 @@ def stale_stages(root: Path, names: list[str]) -> set[str]:
     return set(json.loads(out or "{}"))
 
 
+def prune_lock(root: Path, names: set[str]) -> list[str]:
+    """Drop the ``dvc.lock`` entries of stages that ``dvc.yaml`` no longer defines and return their
+    names. DVC rewrites the entry of each stage it runs and never removes one, so a removed
+    foreach item or a renamed stage would stay in the lock (and in ``dvc metrics``/``plots``
+    diffs) for good. A round trip through ruamel, as DVC writes the file, leaves the kept entries
+    byte for byte."""
+    from ruamel.yaml import YAML
+    path = root / "dvc.lock"
+    if not path.is_file():
+        return []
+    yaml_rt = YAML()
+    data = yaml_rt.load(path.read_text())
+    stale = [k for k in (data.get("stages") or {}) if k not in names]
+    if stale:
+        for k in stale:
+            del data["stages"][k]
+        tmp = path.with_name(f".{path.name}.tmp")
+        with open(tmp, "w") as f:
+            yaml_rt.dump(data, f)
+        os.replace(tmp, path)
+    return stale
+
+
 def repro_under_parent(root: Path, targets: list[str] | None = None, force: bool = False,
                        capture: bool = True) -> str:
     """``dvc repro [--force] [targets]`` under one MLflow parent run named ``repro``: the stage
-    processes DVC starts inherit ``LADA_PARENT_RUN_ID`` and link their runs to it."""
+    processes DVC starts inherit ``LADA_PARENT_RUN_ID`` and link their runs to it. After a
+    successful repro, lock entries of stages no longer in ``dvc.yaml`` are pruned."""
     from pipeline import tracking
     args = ["repro", *(["--force"] if force else []), *(targets or [])]
     with tracking.parent_run("repro", {"flow": "repro", "targets": ",".join(targets or [])}):
         if capture:
-            return run_dvc(root, *args).stdout
-        env = tool_env()
-        rc = subprocess.run([shutil.which("dvc", path=env["PATH"]) or "dvc", *args], cwd=root, env=env).returncode
-        if rc != 0:
-            raise RuntimeError(f"`dvc {' '.join(args)}` failed in {root} (exit {rc})")
-        return ""
+            out = run_dvc(root, *args).stdout
+        else:
+            env = tool_env()
+            rc = subprocess.run([shutil.which("dvc", path=env["PATH"]) or "dvc", *args], cwd=root, env=env).returncode
+            if rc != 0:
+                raise RuntimeError(f"`dvc {' '.join(args)}` failed in {root} (exit {rc})")
+            out = ""
+    dvc_params = yaml.safe_load((root / "params.yaml").read_text()) if (root / "params.yaml").is_file() else {}
+    prune_lock(root, set(load_stages(root / "dvc.yaml", dvc_params or {})))   # the names DVC sees: no overlay
+    return out

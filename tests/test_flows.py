@@ -101,6 +101,19 @@ def test_ablation_plan_order_and_downstream_closure(tmp_path):
     assert _closure_downstream(stages, plan, {"eval_libero@lada"}) == {"eval_libero@lada"}
 
 
+def test_prune_lock_drops_only_stages_dvc_yaml_no_longer_defines(tmp_path):
+    from pipeline.dvcfile import prune_lock
+    keep = ("  finetune@lada-libero:\n    cmd: lada finetune --variant lada --benchmark libero\n    deps:\n"
+            "    - path: models/pretrain/lada\n      hash: md5\n      md5: 0123abcd.dir\n      size: 35675531\n"
+            "      nfiles: 1\n")
+    gone = "  finetune@no_scl-mimicgen:\n    cmd: lada finetune --variant no_scl --benchmark mimicgen\n"
+    (tmp_path / "dvc.lock").write_text("schema: '2.0'\nstages:\n" + keep + gone)
+    assert prune_lock(tmp_path, {"finetune@lada-libero", "tables"}) == ["finetune@no_scl-mimicgen"]
+    assert (tmp_path / "dvc.lock").read_text() == "schema: '2.0'\nstages:\n" + keep     # kept text byte for byte
+    assert prune_lock(tmp_path, {"finetune@lada-libero"}) == []
+    assert prune_lock(tmp_path / "none", set()) == []
+
+
 def test_dvcfile_reports_unresolvable_keys(tmp_path):
     (tmp_path / "dvc.yaml").write_text("stages:\n  s:\n    cmd: echo ${missing.key}\n")
     with pytest.raises(KeyError, match=r"stage s: cannot resolve \$\{missing.key\}"):
@@ -234,3 +247,15 @@ def test_finetune_runs_agree_with_the_variant_lists(name):
     assert set(p["finetune_runs"]) == want
     assert all(k == f"{r['variant']}-{r['benchmark']}" for k, r in p["finetune_runs"].items())
     assert set(p["mimicgen_variants"]) <= set(p["variants"]) and set(p["study_variants"]) <= set(p["mimicgen_variants"])
+
+def test_bytecode_caches_are_not_part_of_stage_dependency_hashes():
+    """Stages list code folders as deps (lada/sim, lada/train, ...); a clean clone writes
+    __pycache__ into them while it runs, so unless DVC ignores bytecode the dvc.lock of one checkout
+    never matches another (a clean-clone run recorded hashes that a tree without .pyc files read
+    as 'modified: lada/sim' for every stage)."""
+    root = Path(__file__).resolve().parents[1]
+    paths = ["lada/sim/__pycache__/base.cpython-311.pyc", "lada/train/loop.pyc", "lada/sim/base.py", "lada/train/loop.py"]
+    out = subprocess.run([str(BIN / "dvc"), "check-ignore", "--non-matching", "--details", *paths],
+                         cwd=root, capture_output=True, text=True)
+    ignored = {ln.split("\t")[-1] for ln in out.stdout.splitlines() if not ln.startswith("::")}
+    assert ignored == set(paths[:2]), out.stdout + out.stderr
