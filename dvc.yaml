@@ -9,7 +9,8 @@ stages:
         lada demos --suite ${key} --tasks ${item.tasks} --per-task ${item.per_task}
         --workers ${demos.workers} --image-size ${demos.image_size} --frame-stride ${demos.frame_stride}
         --image-encoding ${demos.image_encoding} --out data/demos/${key}
-      deps:                                # lada.sim.demos.recording_sources(): all but rollout.py
+      deps:                                # lada/sim: lada.sim.demos.recording_sources() (not rollout.py); then
+                                           # the RLDS writer and the stage module (tests/test_flows.py)
         - lada/sim/__init__.py
         - lada/sim/base.py
         - lada/sim/demos.py
@@ -21,6 +22,9 @@ stages:
         - lada/sim/render.py
         - lada/sim/scene_env.py
         - lada/data/rlds.py
+        - lada/data/rlds_features.py
+        - lada/data/tfrecord_io.py
+        - pipeline/stages/demos.py
       params:
         - render
         - demos.workers
@@ -42,6 +46,8 @@ stages:
       deps:
         - ${item.source}
         - lada/data
+        - lada/actions.py
+        - pipeline/stages/data.py
       params:
         - ingest
         - datasets.${key}
@@ -53,7 +59,9 @@ stages:
     deps:
       - data/frames
       - lada/primitives.py
-      - lada/data/label.py
+      - lada/data
+      - lada/actions.py
+      - pipeline/stages/data.py
     params:
       - primitives
     outs:
@@ -70,6 +78,10 @@ stages:
         - lada/losses.py
         - lada/soft_labels.py
         - lada/baselines/clip_rt.py
+        - lada/primitives.py
+        - lada/data/frames.py
+        - lada/data/schema.py
+        - pipeline/stages/train.py
       params:
         - model
         - primitives
@@ -93,6 +105,13 @@ stages:
         - data/labelled
         - lada/train
         - lada/model.py
+        - lada/losses.py
+        - lada/soft_labels.py
+        - lada/baselines/clip_rt.py
+        - lada/primitives.py
+        - lada/data/frames.py
+        - lada/data/schema.py
+        - pipeline/stages/train.py
       params:
         - model
         - primitives
@@ -126,6 +145,13 @@ stages:
         - data/labelled
         - lada/train
         - lada/model.py
+        - lada/losses.py
+        - lada/soft_labels.py
+        - lada/baselines/clip_rt.py
+        - lada/primitives.py
+        - lada/data/frames.py
+        - lada/data/schema.py
+        - pipeline/stages/train.py
       params:
         - model
         - primitives
@@ -200,6 +226,16 @@ stages:
         - models/finetune/${item}-libero
         - lada/sim
         - lada/policy.py
+        - lada/model.py
+        - lada/train
+        - lada/baselines/clip_rt.py
+        - lada/losses.py
+        - lada/soft_labels.py
+        - lada/primitives.py
+        - lada/actions.py
+        - lada/data/frames.py
+        - lada/data/schema.py
+        - pipeline/stages/evaluate.py
       params:
         - profile
         - render
@@ -220,6 +256,16 @@ stages:
         - models/finetune/${item}-mimicgen
         - lada/sim
         - lada/policy.py
+        - lada/model.py
+        - lada/train
+        - lada/baselines/clip_rt.py
+        - lada/losses.py
+        - lada/soft_labels.py
+        - lada/primitives.py
+        - lada/actions.py
+        - lada/data/frames.py
+        - lada/data/schema.py
+        - pipeline/stages/evaluate.py
       params:
         - profile
         - render
@@ -242,6 +288,16 @@ stages:
         - lada/sim
         - lada/policy.py
         - pipeline/stages/studies.py
+        - lada/model.py
+        - lada/train
+        - lada/baselines/clip_rt.py
+        - lada/losses.py
+        - lada/soft_labels.py
+        - lada/primitives.py
+        - lada/actions.py
+        - lada/data/frames.py
+        - lada/data/schema.py
+        - pipeline/stages/evaluate.py
       params:
         - profile
         - render
@@ -265,6 +321,16 @@ stages:
         - lada/sim
         - lada/policy.py
         - pipeline/stages/studies.py
+        - lada/model.py
+        - lada/train
+        - lada/baselines/clip_rt.py
+        - lada/losses.py
+        - lada/soft_labels.py
+        - lada/primitives.py
+        - lada/actions.py
+        - lada/data/frames.py
+        - lada/data/schema.py
+        - pipeline/stages/evaluate.py
       params:
         - profile
         - render
@@ -285,6 +351,17 @@ stages:
       - models/pretrain/lada
       - data/labelled
       - lada/embeddings.py
+      - lada/model.py
+      - lada/policy.py
+      - lada/train
+      - lada/baselines/clip_rt.py
+      - lada/losses.py
+      - lada/soft_labels.py
+      - lada/primitives.py
+      - lada/actions.py
+      - lada/data/frames.py
+      - lada/data/schema.py
+      - pipeline/stages/embeddings.py
     params:
       - pretrain.heldout_fraction
     outs:
@@ -301,6 +378,7 @@ stages:
       - reports/curves
       - lada/report.py
       - lada/reported.py
+      - pipeline/stages/report.py
     params:
       - profile
       - variants

@@ -259,3 +259,53 @@ def test_bytecode_caches_are_not_part_of_stage_dependency_hashes():
                          cwd=root, capture_output=True, text=True)
     ignored = {ln.split("\t")[-1] for ln in out.stdout.splitlines() if not ln.startswith("::")}
     assert ignored == set(paths[:2]), out.stdout + out.stderr
+
+
+# Each stage's code: the library module its command calls (and what that imports, statically),
+# plus its own pipeline/stages module. pipeline/tracking.py and pipeline/params.py are left out by
+# design: they move metrics and params, they compute no result.
+STAGE_CODE = {
+    "demos": ["lada/sim/demos.py", "pipeline/stages/demos.py"],
+    "ingest": ["lada/data/ingest.py", "pipeline/stages/data.py"],
+    "label": ["lada/data/label.py", "pipeline/stages/data.py"],
+    "pretrain": ["lada/train/pretraining.py", "pipeline/stages/train.py"],
+    "finetune": ["lada/train/finetuning.py", "pipeline/stages/train.py"],
+    "finetune_study": ["lada/train/finetuning.py", "pipeline/stages/train.py"],
+    "eval_libero": ["lada/sim/rollout.py", "lada/policy.py", "pipeline/stages/evaluate.py"],
+    "eval_mimicgen": ["lada/sim/rollout.py", "lada/policy.py", "pipeline/stages/evaluate.py"],
+    "eval_generalization": ["lada/sim/rollout.py", "lada/policy.py", "pipeline/stages/studies.py", "pipeline/stages/evaluate.py"],
+    "mimicgen_multitask": ["lada/sim/rollout.py", "lada/policy.py", "pipeline/stages/studies.py", "pipeline/stages/evaluate.py"],
+    "embeddings": ["lada/embeddings.py", "pipeline/stages/embeddings.py"],
+    "tables": ["lada/report.py", "pipeline/stages/report.py"],
+}
+
+
+def _code_closure(root: Path, entries: list[str]) -> set[str]:
+    import modulefinder
+    found = set(entries)
+    for entry in entries:
+        if not entry.startswith("lada/"):
+            continue
+        mf = modulefinder.ModuleFinder(path=[str(root)], excludes=["torch", "numpy"])
+        mf.run_script(str(root / entry))   # scans every code object, so function-level imports count
+        found |= {str(Path(m.__file__).relative_to(root)) for n, m in mf.modules.items()
+                  if n.startswith("lada") and m.__file__ and Path(m.__file__).name != "__init__.py"}
+    return found
+
+
+def test_every_stage_depends_on_the_code_it_runs():
+    """A change to any module a stage's command imports must re-run that stage (FinetuneDataset in
+    lada/data/frames.py once fed every training stage without being a dep of one)."""
+    from pipeline.params import load_params
+    root = Path(__file__).resolve().parents[1]
+    stages = load_stages(root / "dvc.yaml", load_params(root / "params.yaml"))
+    assert {n.split("@")[0] for n in stages} == set(STAGE_CODE)
+    closures = {group: _code_closure(root, entries) for group, entries in STAGE_CODE.items()}
+    missing = {}
+    for name, st in stages.items():
+        deps = [d.rstrip("/") for d in st.deps]
+        uncovered = sorted(f for f in closures[name.split("@")[0]]
+                           if not any(f == d or f.startswith(d + "/") for d in deps))
+        if uncovered:
+            missing[name] = uncovered
+    assert missing == {}
