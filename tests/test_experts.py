@@ -13,6 +13,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from lada.sim.base import get_suite, make_env, make_expert  # noqa: E402
 from lada.sim.experts import PickPlace, plan_skills  # noqa: E402
 from lada.sim.experts_articulated import Drawer, Knob  # noqa: E402
+from lada.sim.experts_geom import hand_clearance, push_path  # noqa: E402
 
 
 def test_plan_orders_open_then_knobs_then_place_then_close():
@@ -28,6 +29,29 @@ def test_plan_names_an_uncovered_predicate():
     task = get_suite("libero_goal")[0]
     with pytest.raises(NotImplementedError, match="stack"):
         plan_skills([["stack", "a", "b"]], task)
+
+
+def test_push_path_is_straight_when_clear_and_detours_round_a_box():
+    start, goal = np.array([0.0, 0.0]), np.array([0.0, 0.3])
+    assert len(push_path(start, goal, 0.05, np.zeros((0, 4)))) == 1        # one leg, to the goal
+    box = np.array([[-0.03, 0.12, 0.03, 0.18]])                            # square on the line
+    path = push_path(start, goal, 0.05, box)
+    assert len(path) == 2 and np.linalg.norm(path[-1] - goal) <= 0.025 * np.sqrt(2) + 1e-9
+    # The detour's legs keep the disc out of the box: every sample is >= radius from it.
+    legs = np.concatenate([np.linspace(a, b, 50) for a, b in zip([start, path[0]], path)])
+    gap = np.maximum(np.maximum(box[0, :2] - legs, legs - box[0, 2:]), 0.0)
+    assert np.linalg.norm(gap, axis=1).min() >= 0.05 - 1e-3
+    # Out of reach on one side: the detour goes round the other.
+    side = np.sign(path[0][0])
+    far = push_path(start, goal, 0.05, box, reach=(np.array([-side * 0.5, 0.15]), 0.55))
+    assert np.sign(far[0][0]) == -side
+
+
+def test_hand_clearance_prefers_the_yaw_that_misses_a_neighbour():
+    # A box 9 cm along +x of the hand: closing along x (yaw 0) overlaps it, along y clears it.
+    box = np.array([[0.08, -0.02, 0.12, 0.02]])
+    clear = hand_clearance(np.zeros((1, 2)), np.array([0.0, np.pi / 2]), box)
+    assert clear[0] < 0 < clear[1]
 
 
 def _solve(suite: str, task_id: int, init: int) -> tuple[bool, list[str]]:
@@ -55,7 +79,8 @@ def _solve(suite: str, task_id: int, init: int) -> tuple[bool, list[str]]:
     ("libero_goal", 7, ["Knob"]),                    # turn on the stove
     ("libero_goal", 3, ["Drawer", "PickPlace"]),     # a closed drawer is opened before the bowl goes in
     ("libero_90", 33, ["DoorClose"]),                # close the microwave
-], ids=["drawer_open", "drawer_close", "knob_on", "drawer_then_pick_place", "door_close"])
+    ("libero_goal", 5, ["Push"]),                    # slide the plate round the cream cheese
+], ids=["drawer_open", "drawer_close", "knob_on", "drawer_then_pick_place", "door_close", "push"])
 def test_articulated_expert_composes_its_skills_and_solves(suite, task_id, skills):
     ok, kinds = _solve(suite, task_id, 0)
     assert kinds == skills and ok

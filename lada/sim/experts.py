@@ -3,9 +3,9 @@
 A task's goal (``parsed_problem["goal_state"]``, e.g. ``[["in", "alphabet_soup_1",
 "basket_1_contain_region"]]``) becomes a list of skills (the non-pick ones live in
 :mod:`lada.sim.experts_articulated`): ``On``/``In`` -> pick and place (``In`` a closed drawer
-opens it first), ``Open``/``Close`` a drawer -> pull its handle bar / push it shut, ``Close`` a
-hinged door -> push it along its arc, ``TurnOn``/``TurnOff`` -> turn a stove knob. Skills run
-opening first, then knobs, placing, and closing last. New tasks need no new code where their
+opens it first; ``On`` a table region, for a plate too wide and flat to pick -> slide it there),
+``Open``/``Close`` a drawer -> pull its handle bar / push it shut, ``Close`` a hinged door ->
+push it along its arc, ``TurnOn``/``TurnOff`` -> turn a stove knob. Skills run opening first, then knobs, placing, and closing last. New tasks need no new code where their
 predicates are covered; an uncovered one (``Open`` a hinged door) raises naming it. Every skill
 emits the 7-D OSC_POSE action a policy emits ([-1, 1] = +-5 cm, +-0.5 rad per step; gripper -1
 open, +1 close).
@@ -296,7 +296,7 @@ def plan_skills(goal: list[list[str]], task: TaskSpec, raw: Any = None) -> list[
 
     With the env's ``raw`` domain, ``In`` a closed drawer's region first opens that drawer.
     """
-    from lada.sim.experts_articulated import DoorClose, Drawer, Knob
+    from lada.sim.experts_articulated import DoorClose, Drawer, Knob, Push, is_pushable
 
     skills: list[Any] = []
     preds = sorted(goal, key=lambda p: _ORDER.get(p[0].lower(), 9))   # stable: BDDL order within a kind
@@ -310,7 +310,10 @@ def plan_skills(goal: list[list[str]], task: TaskSpec, raw: Any = None) -> list[
                     and _is_drawer(raw, tgt) and not raw.object_states_dict[tgt].is_open()):
                 skills.append(Drawer(tgt, want_open=True))
                 opened.add(tgt)
-            skills.append(PickPlace(pred[1], tgt))
+            if name == "on" and raw is not None and is_pushable(raw, pred[1], tgt):
+                skills.append(Push(pred[1], tgt))
+            else:
+                skills.append(PickPlace(pred[1], tgt))
         elif name in ("open", "close") and len(pred) == 2 and _is_drawer(raw, pred[1]):
             skills.append(Drawer(pred[1], want_open=name == "open"))
             opened.add(pred[1])

@@ -111,3 +111,88 @@ def grasp_candidates(pts: np.ndarray, others: np.ndarray, grasp_z: float,
         out.append((float(score), float(yaw), centre, float(width)))
     out.sort(key=lambda c: c[0])
     return out
+
+
+def xy_boxes(corners: np.ndarray, z_lo: float, z_hi: float) -> np.ndarray:
+    """Axis-aligned xy boxes (B, 4) ``[xmin, ymin, xmax, ymax]`` of the geoms whose corners
+    ``corners`` (B, 8, 3) reach into the height band ``[z_lo, z_hi]`` (what a sliding object hits)."""
+    if len(corners) == 0:
+        return np.zeros((0, 4))
+    zmin, zmax = corners[..., 2].min(1), corners[..., 2].max(1)
+    keep = (zmin < z_hi) & (zmax > z_lo)
+    c = corners[keep]
+    return np.concatenate([c[..., :2].min(1), c[..., :2].max(1)], axis=1)
+
+
+def _penetration(paths: np.ndarray, boxes: np.ndarray, radius: float) -> np.ndarray:
+    """How deep a disc of ``radius`` swept along each sampled path (P, S, 2) enters the boxes
+    (B, 4): sum over samples and boxes of max(0, radius - distance) -> (P,)."""
+    if len(boxes) == 0:
+        return np.zeros(len(paths))
+    p = paths[:, :, None, :]                                          # (P, S, 1, 2)
+    gap = np.maximum(np.maximum(boxes[:, :2] - p, p - boxes[:, 2:]), 0.0)   # (P, S, B, 2)
+    dist = np.linalg.norm(gap, axis=-1)
+    return np.maximum(radius - dist, 0.0).sum(axis=(1, 2))
+
+
+def push_path(start: np.ndarray, goal: np.ndarray, radius: float, boxes: np.ndarray,
+              reach: tuple[np.ndarray, float] | None = None, goal_slack: float = 0.025,
+              span: float = 0.2, grid: float = 0.02, ds: float = 0.01,
+              weight: float = 200.0) -> list[np.ndarray]:
+    """Waypoints (each (2,), the last the goal) for sliding a disc of ``radius`` from ``start`` to
+    within ``goal_slack`` of ``goal`` past the obstacle ``boxes`` (B, 4), staying inside the
+    ``reach`` disc (centre (2,), radius) where one is given.
+
+    Candidates are the straight segment and every two-segment detour through a grid of waypoints
+    around the midpoint, to each of 9 goal points in the slack square. The cost is the path
+    length, plus the goal point's distance from ``goal``, plus ``weight`` x the disc's penetration
+    into the boxes and its excursion out of reach, integrated along the path: a soft cost, so a
+    box the disc already touches at the start does not rule every path out.
+    """
+    start, goal = np.asarray(start, np.float64), np.asarray(goal, np.float64)
+    offs = np.array([[dx, dy] for dx in (-1, 0, 1) for dy in (-1, 0, 1)]) * goal_slack
+    goals = goal + offs                                               # (9, 2)
+    ticks = np.arange(-span, span + 1e-9, grid)
+    vias = (start + goal) / 2 + np.stack(np.meshgrid(ticks, ticks), -1).reshape(-1, 2)   # (V, 2)
+    n = int(np.ceil((2 * span + np.linalg.norm(goal - start)) / ds))
+    s = np.linspace(0.0, 1.0, n)[None, :, None]                       # (1, S, 1)
+
+    def excess(path: np.ndarray) -> np.ndarray:                       # (P, S, 2) -> (P,)
+        pen = _penetration(path, boxes, radius)
+        if reach is not None:
+            pen = pen + np.maximum(np.linalg.norm(path - reach[0], axis=-1) - reach[1], 0.0).sum(1)
+        return pen
+
+    best: tuple[float, list[np.ndarray]] | None = None
+    for g in goals:
+        l1, l2 = np.linalg.norm(vias - start, axis=1), np.linalg.norm(g - vias, axis=1)
+        # Each sample stands for 1/S of its leg's length.
+        pen = (excess(start + s * (vias[:, None] - start)) * l1
+               + excess(vias[:, None] + s * (g - vias[:, None])) * l2) / n
+        cost = l1 + l2 + np.linalg.norm(g - goal) + weight * pen      # slack only where it pays
+        straight_pen = float(excess((start + s[0] * (g - start))[None])[0]) * np.linalg.norm(g - start) / n
+        straight = float(np.linalg.norm(g - start) + np.linalg.norm(g - goal) + weight * straight_pen)
+        k = int(np.argmin(cost))
+        cand = (straight, [g]) if straight <= cost[k] + 1e-3 else (float(cost[k]), [vias[k], g])
+        if best is None or cand[0] < best[0]:
+            best = cand
+    assert best is not None
+    return best[1]
+
+
+def hand_clearance(centres: np.ndarray, yaws: np.ndarray, boxes: np.ndarray,
+                   half_length: float = HAND_HALF_LENGTH, half_width: float = 0.038) -> np.ndarray:
+    """Clearance (m) between the Panda hand's footprint and obstacle ``boxes`` (B, 4) for each
+    closing-axis yaw (Y,), the worst over the hand positions ``centres`` (N, 2) -> (Y,).
+
+    The footprint is the hand's collision box seen from above: ``half_length`` along the closing
+    axis, ``half_width`` across it; negative clearance is overlap.
+    """
+    if len(boxes) == 0:
+        return np.full(len(yaws), np.inf)
+    u = np.stack([np.cos(yaws), np.sin(yaws)], -1)                       # (Y, 2)
+    t = np.linspace(-half_length, half_length, 15)
+    pts = centres[None, :, None, :] + t[None, None, :, None] * u[:, None, None, :]   # (Y, N, 15, 2)
+    p = pts[..., None, :]                                                # (Y, N, 15, 1, 2)
+    gap = np.maximum(np.maximum(boxes[:, :2] - p, p - boxes[:, 2:]), 0.0)
+    return np.linalg.norm(gap, axis=-1).min(axis=(1, 2, 3)) - half_width
