@@ -80,20 +80,19 @@ def main() -> None:
                             persistent_workers=args.workers > 0, prefetch_factor=4 if args.workers else None)
         it = iter(loader)
         cached = [next(it) for _ in range(args.steps)]          # also warms the workers up
+        assert args.episodes * 40 >= (2 * args.steps + 1) * args.batch, "one epoch must cover both timings"
         step(cached[0])                                         # warm up the model
         t0 = time.perf_counter()
         for b in cached:
             step(b)
         t_mem = time.perf_counter() - t0
 
-        def batches():
-            while True:
-                for b in loader:
-                    yield b
-        gen = batches()
+        # Steady state: keep pulling from the same iterator, as a training loop does. (A fresh
+        # ``iter(loader)`` restarts the epoch and refills the shuffle buffer: a once-per-epoch
+        # cost that a short benchmark would otherwise charge to every step.)
         t0 = time.perf_counter()
         for _ in range(args.steps):
-            step(next(gen))
+            step(next(it))
         t_load = time.perf_counter() - t0
     print(f"tiny model, batch {args.batch}, {args.steps} steps, {args.workers} loader workers")
     print(f"in-memory batches: {t_mem / args.steps * 1e3:.1f} ms/step; real loader: "
