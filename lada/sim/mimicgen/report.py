@@ -26,13 +26,14 @@ def expert_report(variants: list[str], inits: list[int] | range, max_steps: int 
 
     ``max_steps`` defaults to the variant's demonstration horizon (400; ThreePieceAssembly 500).
     """
+    from lada.sim.demos import horizon
     from lada.sim.rollout import wilson_interval
 
     rows = []
     for v in variants:
         task = get_suite(v)[0]
         env, expert = make_env(task), make_expert(task)
-        limit = max_steps or int(task.extra["demo_horizon"])
+        limit = horizon(task, max_steps)
         t0, res = time.perf_counter(), []
         try:
             for i in inits:
