@@ -2,7 +2,8 @@
 
 1. evaluator (constant policy, in-process) vs a bare ``env.step`` loop with the same renders (target >= 0.9)
 2. render on query with K=8 vs rendering every step (target >= 4x)
-3. 2 workers vs 1, episodes per second including worker start-up (target >= 1.7x; needs 2 idle cores)
+3. 2 workers vs 1, episodes per second including worker start-up (target >= 1.7x; needs 2 idle cores),
+   with the evaluator's default thread split and with one thread per worker
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/rollout.py [--episodes 4] [--max-steps 40]
 """
@@ -66,19 +67,29 @@ def main() -> None:
         t_query, _, _ = bare_loop(env, task, max(1, n // 2), args.max_steps, 8)
         res["render_on_query_speedup"] = t_every / t_query
         res["render_every_step_renders_per_s"] = renders_e / t_every
-        eps = {}
-        for w in (1, 2):
-            t0 = time.perf_counter()
-            evaluate(ConstantPolicy(), [task], over, workers=w, out_parquet=Path(tmp) / f"w{w}.parquet",
-                     inits=list(range(2 * n)))
-            eps[w] = 2 * n / (time.perf_counter() - t0)
-        res["episodes_per_s_1_worker"] = eps[1]
-        res["episodes_per_s_2_workers"] = eps[2]
-        res["two_vs_one_worker"] = eps[2] / eps[1]
+        # Worker scaling, twice. (a) The evaluator's default split of the cores: one worker gets
+        # both cores (llvmpipe renders on 2 threads), two workers one each, so the ratio counts
+        # only what rendering on one thread leaves idle. (b) One thread per worker whatever the
+        # count (LP_NUM_THREADS / OMP_NUM_THREADS set here, inherited by the spawned workers):
+        # the evaluator's own parallel scaling at fixed per-worker resources.
+        for mode in ("default_split", "one_thread_each"):
+            if mode == "one_thread_each":
+                os.environ["LP_NUM_THREADS"] = os.environ["OMP_NUM_THREADS"] = "1"
+            eps = {}
+            for w in (1, 2):
+                t0 = time.perf_counter()
+                evaluate(ConstantPolicy(), [task], over, workers=w,
+                         out_parquet=Path(tmp) / f"{mode}_w{w}.parquet", inits=list(range(2 * n)))
+                eps[w] = 2 * n / (time.perf_counter() - t0)
+            suffix = "" if mode == "default_split" else "_one_thread_each"
+            res[f"episodes_per_s_1_worker{suffix}"] = eps[1]
+            res[f"episodes_per_s_2_workers{suffix}"] = eps[2]
+            res[f"two_vs_one_worker{suffix}"] = eps[2] / eps[1]
     res["cpu_count"] = os.cpu_count() or 0
     res["load_avg_1min"] = os.getloadavg()[0]
     print(json.dumps({k: round(v, 3) for k, v in res.items()}, indent=1))
-    for name, target in (("evaluator_vs_bare", 0.9), ("render_on_query_speedup", 4.0), ("two_vs_one_worker", 1.7)):
+    for name, target in (("evaluator_vs_bare", 0.9), ("render_on_query_speedup", 4.0), ("two_vs_one_worker", 1.7),
+                         ("two_vs_one_worker_one_thread_each", 1.7)):
         print(f"{name:26s} {res[name]:6.2f}  (target >= {target})  {'ok' if res[name] >= target else 'BELOW'}")
 
 
