@@ -114,6 +114,8 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
   benchmarks:
     libero:                      # multi-task over the four LIBERO suites
       chunk: 8
+      steps: 1200                # lada held-out L1 ratio 0.60 at 600 steps of this schedule, 0.42 at
+                                 # 900, 0.37 at 1200 (a 1200-step run, evaluated every 300)
       sources:
         libero_spatial: data/labelled/libero_spatial
         libero_object: data/labelled/libero_object
