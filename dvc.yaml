@@ -17,6 +17,7 @@ stages:
         - lada/sim/experts.py
         - lada/sim/experts_articulated.py
         - lada/sim/experts_geom.py
+        - lada/sim/experts_insert.py
         - lada/sim/libero.py
         - lada/sim/mimicgen
         - lada/sim/render.py

@@ -13,6 +13,9 @@ open, +1 close).
 What mattered (DESIGN.md): a small integral term in the position loop (proportional OSC stops
 2-3 cm short), gripper pointing down with yaw taken from the live finger pads, grasps scored
 against neighbouring objects, and steering the carried object, not the hand, onto the target.
+Objects too wide for the fingers are taken by the rim when open-topped (bowls, mugs) and by the
+handle when lidded (moka pots: a rim grasp slips); the hand flies in above tall neighbours; and
+objects put on one region (two pots on a stove) get side-by-side slots in it.
 """
 
 from __future__ import annotations
@@ -22,8 +25,8 @@ from typing import Any
 import numpy as np
 
 from lada.sim.base import TaskSpec
-from lada.sim.experts_geom import (FINGER_OPENING, axis_angle_of, body_points, frame,
-                                   grasp_candidates)
+from lada.sim.experts_geom import (FINGER_OPENING, axis_angle_of, body_boxes, body_points,
+                                   find_handle, frame, grasp_candidates, segment_distance)
 
 POS_SCALE = 0.05     # OSC_POSE: action 1.0 = 5 cm position delta
 ROT_SCALE = 0.5      # OSC_POSE: action 1.0 = 0.5 rad orientation delta
@@ -108,10 +111,14 @@ def _scene_points(raw: Any, exclude: set[str]) -> np.ndarray:
 
 
 class PickPlace:
-    """Pick ``obj`` and put it on/in ``target`` (an object or a region site)."""
+    """Pick ``obj`` and put it on/in ``target`` (an object or a region site).
 
-    def __init__(self, obj: str, target: str) -> None:
-        self.obj, self.target = obj, target
+    ``slot`` = (k, n): the k-th of n objects put on the same region (two moka pots on one stove),
+    spread along the region's longer side so that the second does not land on the first.
+    """
+
+    def __init__(self, obj: str, target: str, slot: tuple[int, int] = (0, 1)) -> None:
+        self.obj, self.target, self.slot = obj, target, slot
         self.phase, self.t, self.tries = "plan", 0, 0
         self.prev: np.ndarray | None = None
 
@@ -141,14 +148,32 @@ class PickPlace:
                 xy_in = drawer_place_xy(raw, self.target, self._obj_points(raw), xyz, site)
                 if xy_in is not None:
                     return xy_in, surface, max(top, surface)
-            return xyz[:2], surface, max(top, surface)
+            return xyz[:2] + self._slot_offset(raw, site, pts), surface, max(top, surface)
         pos = np.array(d.xpos[_body_id(raw, self.target)])
         pts = body_points(m, d, _body_id(raw, self.target))
         near = pts[np.linalg.norm(pts[:, :2] - pos[:2], axis=1) < 0.03]
         surface = float(near[:, 2].max()) if len(near) else float(pos[2])
         return pos[:2], surface, float(pts[:, 2].max()) if len(pts) else surface
 
-    def _plan_grasp(self, raw: Any) -> None:
+    def _slot_offset(self, raw: Any, site: Any, parent_pts: np.ndarray) -> np.ndarray:
+        """xy offset (2,) of this object's slot from the region's centre; zero for a lone object."""
+        k, n = self.slot
+        if n == 1:
+            return np.zeros(2)
+        m, d = raw.sim.model._model, raw.sim.data._data
+        half = np.abs(np.asarray(d.site_xmat[m.site(self.target).id]).reshape(3, 3)
+                      @ np.asarray(site.size, dtype=float))[:2]                      # (2,)
+        # The longer side of the region, else of the object it lies on (a square stove region).
+        ext = np.ptp(parent_pts[:, :2], axis=0) if len(parent_pts) else np.ones(2)
+        axis = int(np.argmax(half)) if abs(half[0] - half[1]) > 1e-6 else int(np.argmax(ext))
+        # ~10 cm apart (a moka pot is 8 cm across), ending 2.5 cm inside the region's edges:
+        # the BDDL check treats each object as its centre point.
+        spacing = min(0.10, 2 * (half[axis] - 0.025) / (n - 1))
+        out = np.zeros(2)
+        out[axis] = (k - (n - 1) / 2) * spacing
+        return out
+
+    def _plan_grasp(self, raw: Any, hand: Hand) -> None:
         pts = self._obj_points(raw)
         others = _scene_points(raw, {self.obj})
         top, bottom = pts[:, 2].max(), pts[:, 2].min()
@@ -157,7 +182,14 @@ class PickPlace:
         grasp_z = max(bottom + min(0.012, height / 2), top - 0.03)
         best = grasp_candidates(pts, others, grasp_z)[0]
         _, yaw, centre, width = best
+        handle = None
         if width > FINGER_OPENING - 0.004:
+            handle = self._handle_grasp(raw, others)
+        if handle is not None:
+            # Too wide, and lidded (a moka pot): pinch its handle across its thin side.
+            centre, yaw = handle
+            self.rim = False
+        elif width > FINGER_OPENING - 0.004:
             # Wider than the opening (bowls): grasp the rim wall, closing radially.
             centre_xy = (pts[:, :2].max(0) + pts[:, :2].min(0)) / 2
             radius = float(np.min((pts[:, :2].max(0) - pts[:, :2].min(0)) / 2))
@@ -173,6 +205,23 @@ class PickPlace:
             self.rim = False
         self.grasp = centre
         self.yaw_axis = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        # Fly in above anything tall beside the way to the grasp: a straight diagonal to 8 cm above a
+        # flat box sweeps the open fingers through the milk carton next to it (libero_10 task 1)
+        # and knocks it over onto the box.
+        near = segment_distance(others[:, :2], hand.pos()[:2], centre[:2]) < 0.07 if len(others) else []
+        self.z_above = max(centre[2] + 0.08, float(others[near, 2].max()) + 0.04 if np.any(near) else 0.0)
+
+    def _handle_grasp(self, raw: Any, others: np.ndarray) -> tuple[np.ndarray, float] | None:
+        """(grasp centre (3,), yaw) on the handle of a lidded object, or None (no handle, open top)."""
+        _, boxes = body_boxes(raw.sim.model._model, raw.sim.data._data, _body_id(raw, self.obj))
+        mask, open_top = find_handle(boxes)
+        if open_top or not mask.any():
+            return None
+        grip = boxes[mask].reshape(-1, 3)
+        # The fingers must clear the body as well as the neighbours.
+        avoid = np.concatenate([others, boxes[~mask].reshape(-1, 3)])
+        score, yaw, centre, width = grasp_candidates(grip, avoid, float(grip[:, 2].max()) - 0.012)[0]
+        return (centre, yaw) if width < FINGER_OPENING - 0.004 else None
 
     # -- the state machine ---------------------------------------------------------------
     def _go(self, phase: str, hand: Hand) -> None:
@@ -189,10 +238,13 @@ class PickPlace:
         raw = env.raw
         self.t += 1
         if self.phase == "plan":
-            self._plan_grasp(raw)
+            self._plan_grasp(raw, hand)
             self._go("above", hand)
         if self.phase == "above":
-            tgt = self.grasp + np.array([0, 0, 0.08])
+            tgt = np.array([*self.grasp[:2], self.z_above])
+            if hand.pos()[2] < self.z_above - 0.03 and np.linalg.norm(tgt[:2] - hand.pos()[:2]) > 0.04:
+                tgt[:2] = hand.pos()[:2]                 # rise first, then cross over
+
             a = hand.action(tgt, self.yaw_axis, -1.0)
             yaw_ok = abs(hand.closing_axis() @ self.yaw_axis) > 0.995
             if (np.linalg.norm(tgt - hand.pos()) < 0.015 and yaw_ok) or self.t > 80:
@@ -297,10 +349,12 @@ def plan_skills(goal: list[list[str]], task: TaskSpec, raw: Any = None) -> list[
     With the env's ``raw`` domain, ``In`` a closed drawer's region first opens that drawer.
     """
     from lada.sim.experts_articulated import DoorClose, Drawer, Knob, Push, is_pushable
+    from lada.sim.experts_insert import InsertPlace, needs_side_entry
 
     skills: list[Any] = []
     preds = sorted(goal, key=lambda p: _ORDER.get(p[0].lower(), 9))   # stable: BDDL order within a kind
     opened: set[str] = set()
+    on_targets = [p[2] for p in preds if p[0].lower() == "on" and len(p) == 3]
     for pred in preds:
         name = pred[0].lower()
         if name in ("on", "in") and len(pred) == 3:
@@ -312,8 +366,12 @@ def plan_skills(goal: list[list[str]], task: TaskSpec, raw: Any = None) -> list[
                 opened.add(tgt)
             if name == "on" and raw is not None and is_pushable(raw, pred[1], tgt):
                 skills.append(Push(pred[1], tgt))
+            elif name == "in" and raw is not None and needs_side_entry(raw, pred[1], tgt):
+                skills.append(InsertPlace(pred[1], tgt))
             else:
-                skills.append(PickPlace(pred[1], tgt))
+                placed = sum(1 for sk in skills if isinstance(sk, PickPlace) and sk.target == tgt)
+                slot = (placed, on_targets.count(tgt)) if name == "on" else (0, 1)
+                skills.append(PickPlace(pred[1], tgt, slot))
         elif name in ("open", "close") and len(pred) == 2 and _is_drawer(raw, pred[1]):
             skills.append(Drawer(pred[1], want_open=name == "open"))
             opened.add(pred[1])

@@ -23,8 +23,9 @@ from typing import Any
 import numpy as np
 
 from lada.sim.experts import DOWN, Hand
-from lada.sim.experts_geom import (body_points, collision_geoms, geom_corners, hand_clearance,
-                                   push_path, rot_z, subtree_bodies, xy_boxes)
+from lada.sim.experts_geom import (FINGER_OPENING, body_boxes, body_points, box_distance,
+                                   collision_geoms, geom_corners, hand_clearance, push_path, rot_z,
+                                   subtree_bodies, xy_boxes)
 
 PULL = 0.18           # drawer travel commanded (m); the joints stop at 0.16, "open" is past 0.14
 TURN = 1.0            # knob turn commanded (rad); "on" is past 0.5 rad, the joint stops at 2.1
@@ -72,9 +73,7 @@ def _predicate(raw: Any, name: str, pred: str) -> bool:
 
 def _geom_boxes(raw: Any, body: int) -> tuple[np.ndarray, np.ndarray]:
     """Collision geoms (G,) of a body's subtree and their world corners (G, 8, 3)."""
-    m, d = raw.sim.model._model, raw.sim.data._data
-    geoms = collision_geoms(m, subtree_bodies(m, body))
-    return geoms, geom_corners(m, d, geoms).reshape(len(geoms), 8, 3)
+    return body_boxes(raw.sim.model._model, raw.sim.data._data, body)
 
 
 def _grip_to(hand: Hand, width: float) -> float:
@@ -110,7 +109,13 @@ class Drawer(_Phased):
         # Fingers close across the bar's short extent: vertical for a horizontal bar.
         self.close_axis = np.array([0.0, 0.0, 1.0]) if long_side else side
         self.side = side
-        self.table_gap = float(self.bar[2] - 0.9)
+        # Closing a low drawer palm down, the forearm comes to rest on the cabinet's top before the
+        # drawer is shut (libero_10 task 3, the bottom drawer, ~18 cm below the top). Tilting the
+        # palm ~35 degrees towards the cabinet keeps the wrist and forearm out in front of it
+        # (0.4-1.0 rad all close it; a level palm instead runs the wrist into the wine rack).
+        top = float(body_points(m, d, m.body(parent.root_body).id)[:, 2].max())
+        tilt = 0.6 if top - float(self.bar[2]) > 0.15 else 0.0
+        self.push_approach = np.cos(tilt) * DOWN - np.sin(tilt) * self.pull
 
     def step(self, env: Any, hand: Hand) -> tuple[np.ndarray, bool]:
         raw = env.raw
@@ -172,24 +177,24 @@ class Drawer(_Phased):
         face = self.bar + self.pull * 0.03 + np.array([0.0, 0.0, 0.012])
         if self.phase == "above":
             tgt = np.array([*face[:2], max(hand.pos()[2], self.bar[2] + 0.10)])
-            a = hand.action(tgt, self.side, 1.0)
+            a = hand.action(tgt, self.side, 1.0, approach=self.push_approach)
             if np.linalg.norm(tgt - hand.pos()) < 0.015 or self.t > 80:
                 self._go("down", hand)
             return a, False
         if self.phase == "down":
-            a = hand.action(face, self.side, 1.0, max_step=0.6)
+            a = hand.action(face, self.side, 1.0, max_step=0.6, approach=self.push_approach)
             if np.linalg.norm(face - hand.pos()) < 0.008 or self._stalled(hand) or self.t > 50:
                 self._go("push", hand)
             return a, False
         if self.phase == "push":
             tgt = hand.pos() - self.pull * 0.04
             tgt[2] = face[2]
-            a = hand.action(tgt, self.side, 1.0, max_step=0.6, ki=0.0)
+            a = hand.action(tgt, self.side, 1.0, max_step=0.6, ki=0.0, approach=self.push_approach)
             if (_predicate(raw, self.region, "close") and self.t > 3) or self.t > 80:
                 self._go("back", hand)
             return a, False
         tgt = hand.pos() + self.pull * 0.02 + np.array([0.0, 0.0, 0.04])
-        return hand.action(tgt, self.side, 1.0), self.t > 10
+        return hand.action(tgt, self.side, 1.0, approach=self.push_approach), self.t > 10
 
 
 class Knob(_Phased):
@@ -275,7 +280,7 @@ def drawer_place_xy(raw: Any, region: str, obj_pts: np.ndarray, site_xyz: np.nda
     """Where to put an object in an open drawer's region so it clears the cabinet above (2,), or None.
 
     The region's centre can sit under the cabinet's housing even with the drawer open, so the
-    object is moved along the pull direction until its back edge clears the housing's front, but
+    object is moved along the pull direction into the part of the drawer clear of the housing, but
     no further than the region's box (the BDDL ``In`` check treats the object as its centre point).
     """
     m, d = raw.sim.model._model, raw.sim.data._data
@@ -295,15 +300,25 @@ def drawer_place_xy(raw: Any, region: str, obj_pts: np.ndarray, site_xyz: np.nda
     front = float((above @ pull).max())
     half = float(np.ptp(obj_pts @ pull)) / 2
     along = float(site_xyz @ pull)
-    # The drawer's inside: between its back and front boards (its parts but the frontmost, the bar).
+    # The drawer's inside, along the pull: between the inner faces of its front and back walls
+    # (the boards that rise above its floor). An object lowered from above must also clear the
+    # housing's front, so it is centred in [max(back wall, housing front), front wall]: resting
+    # on the front wall it tilts, and its far rim then stops the drawer under the housing.
     _, boxes = _geom_boxes(raw, int(m.jnt_bodyid[jid]))
     proj = boxes @ pull                                                    # (G, 8)
-    body = proj[np.argsort(proj.max(axis=1))[:-1]] if len(proj) > 1 else proj
-    inside = (float(body.min()) + float(body.max())) / 2
+    floor = int(np.argmin(boxes[:, :, 2].max(axis=1)))                    # the lowest-topped board
+    floor_top, floor_mid = float(boxes[floor, :, 2].max()), float(proj[floor].mean())
+    # Boards across the pull (not the side walls), rising above the floor.
+    walls = (boxes[:, :, 2].max(axis=1) > floor_top + 0.01) & (np.ptp(proj, axis=1) < 0.5 * np.ptp(proj[floor]))
+    fronts = walls & (proj.mean(axis=1) > floor_mid)
+    backs = walls & (proj.mean(axis=1) < floor_mid)
+    front_wall = float(proj[fronts].min()) if fronts.any() else float(proj[floor].max())
+    back_wall = float(proj[backs].max()) if backs.any() else float(proj[floor].min())
+    lo = max(back_wall, front)
+    want = (lo + front_wall) / 2 if front_wall - lo >= 2 * half - 0.01 else front + half + 0.005
     site_mat = np.asarray(d.site_xmat[m.site(region).id]).reshape(3, 3)
     size = np.abs(site_mat @ np.asarray(site.size, dtype=float))        # as SiteObject.in_box sizes it
     reach = float(np.abs(size @ np.abs(pull))) - 0.01                    # stay inside the region box
-    want = max(inside, front + half + 0.01)
     shift = float(np.clip(want - along, -reach, reach))
     return (site_xyz + pull * shift)[:2]
 
@@ -376,8 +391,6 @@ class DoorClose(_Phased):
 def is_pushable(raw: Any, obj: str, region: str) -> bool:
     """True for ``On(obj, region)`` that :class:`Push` serves: a table region (a site whose parent
     is not an object) and a flat object (< 3 cm tall) wider than the open fingers both ways."""
-    from lada.sim.experts_geom import FINGER_OPENING
-
     if region not in raw.object_sites_dict or obj not in raw.obj_body_id:
         return False
     if raw.object_states_dict[region].parent_name in raw.obj_body_id:
@@ -411,15 +424,13 @@ class Push(_Phased):
         self.bottom, self.top = float(pts[:, 2].min()), float(pts[:, 2].max())
         radius = float(np.linalg.norm(pts[:, :2] - obj_xy, axis=1).max())
         others = [n for n in list(raw.objects_dict) + list(raw.fixtures_dict) if n != self.obj]
-        corners = [geom_corners(m, d, collision_geoms(m, subtree_bodies(m, int(raw.obj_body_id[n]))))
-                   .reshape(-1, 8, 3) for n in others]
+        corners = [_geom_boxes(raw, int(raw.obj_body_id[n]))[1] for n in others]
         allc = np.concatenate(corners) if corners else np.zeros((0, 8, 3))      # (B, 8, 3)
         # Fly in above whatever lies between the hand and the plate (a bowl beside it catches the
         # fingertips on a straight diagonal descent).
         line = hand.pos()[:2] + np.linspace(0, 1, 20)[:, None] * (obj_xy - hand.pos()[:2])
-        lo, hi = allc[..., :2].min(1), allc[..., :2].max(1)                        # (B, 2)
-        gap = np.maximum(np.maximum(lo[:, None] - line, line - hi[:, None]), 0.0)  # (B, 20, 2)
-        under = np.linalg.norm(gap, axis=-1).min(1) < 0.06
+        flat = np.concatenate([allc[..., :2].min(1), allc[..., :2].max(1)], axis=1)   # (B, 4)
+        under = box_distance(line, flat).min(0) < 0.06
         self.z_above = max(self.top + 0.06, float(allc[under][..., 2].max()) + 0.05 if under.any() else 0.0)
         # The path keeps the plate clear of what it would hit and where the arm reaches it low
         # over the table: the hand leads it by ~4 cm, and near full stretch OSC cannot move the
@@ -465,7 +476,7 @@ class Push(_Phased):
         if self.phase == "plan":
             self._plan(raw, hand)
             self._go("above", hand)
-        _, obj_xy = self._geometry(raw)
+        obj_xy = np.array(raw.sim.data.xpos[int(raw.obj_body_id[self.obj])][:2])
         err = self.path[0] - obj_xy
         u = err / max(float(np.linalg.norm(err)), 1e-9)
         axis = self.axis

@@ -50,6 +50,42 @@ def body_points(model: Any, data: Any, body: int) -> np.ndarray:
     return geom_corners(model, data, collision_geoms(model, subtree_bodies(model, body)))
 
 
+def body_boxes(model: Any, data: Any, body: int) -> tuple[np.ndarray, np.ndarray]:
+    """Collision geoms (G,) of a body's subtree and their world corners (G, 8, 3)."""
+    geoms = collision_geoms(model, subtree_bodies(model, body))
+    return geoms, geom_corners(model, data, geoms).reshape(len(geoms), 8, 3)
+
+
+def find_handle(boxes: np.ndarray) -> tuple[np.ndarray, bool]:
+    """The handle of an object given as collision boxes (G, 8, 3) -> (handle mask (G,), open top).
+
+    The body's axis is the centre of its lowest boxes (the base); a handle is the boxes whose
+    centres stand out from the axis by more than the body's typical radius + 1.5 cm, on the side
+    of the farthest one (a moka pot's spout, on the other side, is not its handle). ``open top``
+    is True when nothing covers the axis at the top (a mug, a bowl: grasp the rim), False for a
+    lidded body (a moka pot: no rim to pinch).
+    """
+    centres = boxes.mean(axis=1)                                          # (G, 3)
+    bottom, top = boxes[..., 2].min(), boxes[..., 2].max()
+    base = boxes[..., 2].min(axis=1) < bottom + 0.005
+    axis = centres[base, :2].mean(axis=0)
+    rel = centres[:, :2] - axis
+    dist = np.linalg.norm(rel, axis=1)
+    far = int(np.argmax(dist))
+    dirn = rel[far] / max(float(dist[far]), 1e-9)
+    handle = (dist > np.median(dist) + 0.015) & (rel @ dirn > 0.7 * dist)
+    top_boxes = boxes[..., 2].max(axis=1) > top - 0.02
+    covered = top_boxes & (dist < 0.5 * np.median(dist[~handle])) if (~handle).any() else top_boxes
+    return handle, not bool(covered.any())
+
+
+def segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance of each point (N, D) from the segment a-b (D,) -> (N,)."""
+    ab = np.asarray(b, dtype=np.float64) - a
+    t = np.clip((points - a) @ ab / max(float(ab @ ab), 1e-12), 0.0, 1.0)
+    return np.linalg.norm(points - (a + t[:, None] * ab), axis=1)
+
+
 def rot_z(theta: float) -> np.ndarray:
     c, s = np.cos(theta), np.sin(theta)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -124,14 +160,20 @@ def xy_boxes(corners: np.ndarray, z_lo: float, z_hi: float) -> np.ndarray:
     return np.concatenate([c[..., :2].min(1), c[..., :2].max(1)], axis=1)
 
 
+def box_distance(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """Distance from each xy point (..., 2) to each xy box (B, 4) ``[xmin, ymin, xmax, ymax]``,
+    zero inside -> (..., B)."""
+    p = points[..., None, :]
+    gap = np.maximum(np.maximum(boxes[:, :2] - p, p - boxes[:, 2:]), 0.0)
+    return np.linalg.norm(gap, axis=-1)
+
+
 def _penetration(paths: np.ndarray, boxes: np.ndarray, radius: float) -> np.ndarray:
     """How deep a disc of ``radius`` swept along each sampled path (P, S, 2) enters the boxes
     (B, 4): sum over samples and boxes of max(0, radius - distance) -> (P,)."""
     if len(boxes) == 0:
         return np.zeros(len(paths))
-    p = paths[:, :, None, :]                                          # (P, S, 1, 2)
-    gap = np.maximum(np.maximum(boxes[:, :2] - p, p - boxes[:, 2:]), 0.0)   # (P, S, B, 2)
-    dist = np.linalg.norm(gap, axis=-1)
+    dist = box_distance(paths, boxes)                                 # (P, S, B)
     return np.maximum(radius - dist, 0.0).sum(axis=(1, 2))
 
 
@@ -193,6 +235,4 @@ def hand_clearance(centres: np.ndarray, yaws: np.ndarray, boxes: np.ndarray,
     u = np.stack([np.cos(yaws), np.sin(yaws)], -1)                       # (Y, 2)
     t = np.linspace(-half_length, half_length, 15)
     pts = centres[None, :, None, :] + t[None, None, :, None] * u[:, None, None, :]   # (Y, N, 15, 2)
-    p = pts[..., None, :]                                                # (Y, N, 15, 1, 2)
-    gap = np.maximum(np.maximum(boxes[:, :2] - p, p - boxes[:, 2:]), 0.0)
-    return np.linalg.norm(gap, axis=-1).min(axis=(1, 2, 3)) - half_width
+    return box_distance(pts, boxes).min(axis=(1, 2, 3)) - half_width
