@@ -207,9 +207,11 @@ class PickPlace:
         self.yaw_axis = np.array([np.cos(yaw), np.sin(yaw), 0.0])
         # Fly in above anything tall beside the way to the grasp: a straight diagonal to 8 cm above a
         # flat box sweeps the open fingers through the milk carton next to it (libero_10 task 1)
-        # and knocks it over onto the box.
-        near = segment_distance(others[:, :2], hand.pos()[:2], centre[:2]) < 0.07 if len(others) else []
-        self.z_above = max(centre[2] + 0.08, float(others[near, 2].max()) + 0.04 if np.any(near) else 0.0)
+        # and knocks it over onto the box. Only movable objects count: over a fixture (the open
+        # drawer beside the bowl in libero_goal task 3) the hand could not come down again.
+        loose = _scene_points(raw, {self.obj, *raw.fixtures_dict})
+        near = segment_distance(loose[:, :2], hand.pos()[:2], centre[:2]) < 0.07 if len(loose) else []
+        self.z_above = max(centre[2] + 0.08, float(loose[near, 2].max()) + 0.04 if np.any(near) else 0.0)
 
     def _handle_grasp(self, raw: Any, others: np.ndarray) -> tuple[np.ndarray, float] | None:
         """(grasp centre (3,), yaw) on the handle of a lidded object, or None (no handle, open top)."""
