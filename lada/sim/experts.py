@@ -222,7 +222,7 @@ class PickPlace:
         grip = boxes[mask].reshape(-1, 3)
         # The fingers must clear the body as well as the neighbours.
         avoid = np.concatenate([others, boxes[~mask].reshape(-1, 3)])
-        score, yaw, centre, width = grasp_candidates(grip, avoid, float(grip[:, 2].max()) - 0.012)[0]
+        _, yaw, centre, width = grasp_candidates(grip, avoid, float(grip[:, 2].max()) - 0.012)[0]
         return (centre, yaw) if width < FINGER_OPENING - 0.004 else None
 
     # -- the state machine ---------------------------------------------------------------
@@ -246,7 +246,6 @@ class PickPlace:
             tgt = np.array([*self.grasp[:2], self.z_above])
             if hand.pos()[2] < self.z_above - 0.03 and np.linalg.norm(tgt[:2] - hand.pos()[:2]) > 0.04:
                 tgt[:2] = hand.pos()[:2]                 # rise first, then cross over
-
             a = hand.action(tgt, self.yaw_axis, -1.0)
             yaw_ok = abs(hand.closing_axis() @ self.yaw_axis) > 0.995
             if (np.linalg.norm(tgt - hand.pos()) < 0.015 and yaw_ok) or self.t > 80:

@@ -2,8 +2,9 @@
 
 The microwave of libero_10 task 9 is 14 cm tall inside and the mug 10 cm: a top-down place stops on
 the microwave's roof, and a hand holding the rim cannot follow the mug in. So the mug is taken by
-its handle from the side, palm level, turned until the handle points out of the opening, slid in
-through the opening with the hand outside, set down and let go.
+its handle from above, turned and set down in front of the opening with the handle pointing out,
+then taken by the handle again from the side and slid in through the opening with the hand
+outside, set down and let go.
 
 Geometry comes from the enclosure's fixed collision boxes (the door, on its own joint, is left
 out): the floor and ceiling over the BDDL region, the one side without a wall (the opening), and
@@ -18,11 +19,10 @@ from typing import Any
 import numpy as np
 
 from lada.sim.experts import DOWN, Hand
-from lada.sim.experts_articulated import _Phased
+from lada.sim.experts_articulated import TURN_RATE, _Phased
 from lada.sim.experts_geom import (FINGER_OPENING, body_boxes, collision_geoms, find_handle,
                                    geom_corners, rot_z, subtree_bodies)
 
-TURN_RATE = 0.12  # rad per step of the commanded yaw while turning the object
 SIDE_PITCH = 0.5  # rad the palm points below level in the grasp from the side
 HAND_HEIGHT = 0.10  # m of hand above the grip site that a top-down place needs under a ceiling
 
@@ -96,7 +96,8 @@ def enclosure(raw: Any, region: str) -> Enclosure | None:
     left = proj.max(1)[proj.max(1) < c_lat]
     right = proj.min(1)[proj.min(1) > c_lat]
     h_lat = float(half[:2] @ np.abs(lateral))
-    across = (float(left.max()) if len(left) else c_lat - h_lat, float(right.min()) if len(right) else c_lat + h_lat)
+    across = (float(left.max()) if len(left) else c_lat - h_lat,
+              float(right.min()) if len(right) else c_lat + h_lat)
     c_in, h_in = float(centre[:2] @ inward), float(half[:2] @ np.abs(inward))
     return Enclosure(inward, lateral, front, floor, ceiling, (c_in - h_in, c_in + h_in), across)
 
@@ -207,7 +208,6 @@ class InsertPlace(_Phased):
         if self.phase == "plan":
             self._plan(raw)
             self._go("above", hand)
-        obj_xy, bottom = self._obj(raw)
         if self.phase == "above":
             tgt = np.array([*self.grasp[:2], max(self.grasp[2] + 0.08, hand.pos()[2])])
             a = self._top(hand, tgt, -1.0)
@@ -234,6 +234,7 @@ class InsertPlace(_Phased):
             if self.t > 15 and self.phase == "retry":
                 self._go("plan", hand)
             return a, self.phase == "failed" and self.t > 15
+        obj_xy, bottom = self._obj(raw)
         if self.phase == "lift":
             a = self._top(hand, np.array([*self.grasp[:2], self.carry_z]), 1.0)
             if hand.pos()[2] > self.carry_z - 0.01 or self.t > 40:
