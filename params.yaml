@@ -107,15 +107,17 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
   eval_batches: 8                # 256 frames: the whole held-out split of the default data
   checkpoint_every: 300
   optim: {lr: 0.001, warmup_steps: 20}
-  freeze: text                   # model.freeze for fine-tuning only (the few instructions need no
-                                 # text training here): 115 -> 96 s a LIBERO run. Paper: none
+  freeze: none                   # model.freeze for fine-tuning only (as the paper). Freezing the
+                                 # text tower is ~8% faster a step but ended higher: held-out L1 ratio
+                                 # LIBERO (900 steps) 0.545 frozen, 0.526 not; MimicGen 0.598, 0.581
   augment: {enabled: false}      # at this data scale augmentation under-fits: with it the same run
                                  # ends at 0.69 instead of 0.50. Paper: the OpenVLA augmentation
   benchmarks:
     libero:                      # multi-task over the four LIBERO suites
       chunk: 8
-      steps: 1200                # lada held-out L1 ratio 0.60 at 600 steps of this schedule, 0.42 at
-                                 # 900, 0.37 at 1200 (a 1200-step run, evaluated every 300)
+      steps: 900                 # lada held-out L1 ratio on the session-8 data: 0.513 at 1200 steps
+                                 # (text frozen), 0.526 at 900 (not frozen); 1200 put the default run
+                                 # over its 45-min budget
       sources:
         libero_spatial: data/labelled/libero_spatial
         libero_object: data/labelled/libero_object

@@ -53,6 +53,28 @@ def test_step_returns_done_and_rejects_bad_actions(env):
         env.step(np.zeros(6))
 
 
+def test_episode_does_not_depend_on_the_episode_before(env):
+    """With hard_reset=False the env is reused across episodes; a reset must leave nothing of the
+    last one behind. robosuite's gripper integrates its command and kept it across resets, so after
+    an episode ending with the gripper closed the next episode's first steps differed."""
+    wait = np.array([0, 0, 0, 0, 0, 0, -1.0])
+    env.reset(0)
+    after_fresh_reset = [env.step(wait) or env.get_state() for _ in range(3)]
+    env.reset(1)
+    for _ in range(5):
+        env.step(np.array([0, 0, 0, 0, 0, 0, 1.0]))       # close the gripper
+    env.reset(0)
+    again = [env.step(wait) or env.get_state() for _ in range(3)]
+    np.testing.assert_array_equal(np.stack(again), np.stack(after_fresh_reset))
+    for seed in (3, 3):                                   # demonstrations' random scenes, likewise
+        env.reset_random(seed)
+        env.step(np.array([0, 0, 0, 0, 0, 0, 1.0]))
+    env.reset_random(3)
+    first = env.step(wait) or env.get_state()
+    env.reset_random(3)
+    np.testing.assert_array_equal(env.step(wait) or env.get_state(), first)
+
+
 def test_restored_state_renders_identical_frames(env):
     env.reset(1)
     for _ in range(3):

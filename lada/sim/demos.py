@@ -7,8 +7,9 @@ Rendering dominates CPU cost, so generation has three resumable passes:
    are saved (``<out>/states/<task>/<idx>.npz``); failures are counted in a small marker file
    (``<idx>.failed.json``) so a resumed run does not redo them, and are never written as data.
 2. **render**: frames are rendered from the saved states every ``frame_stride`` steps through the
-   one render path (:mod:`lada.sim.render`), in parallel workers, and stored encoded
-   (``<out>/frames/<size>/<task>/<idx>.npz``). Re-rendering at 256² needs no expert.
+   one render path (:mod:`lada.sim.render`), in the worker that recorded them (one job per
+   episode: see ``_demo_job``), and stored encoded (``<out>/frames/<size>/<task>/<idx>.npz``).
+   Re-rendering at 256² needs no expert.
 3. **write**: all rendered episodes become ``<out>/<suite>/<version>/`` via
    :class:`lada.data.rlds.RldsWriter`. Actions are the env's OSC_POSE actions, unconverted.
 
@@ -185,12 +186,10 @@ def run_expert(env: Any, expert: Any, task: TaskSpec, max_steps: int) -> dict[st
     return None
 
 
-def _record_job(job: tuple[TaskSpec, int, DemoConfig, str]) -> tuple[str, int, bool]:
-    """Worker: record one demonstration (or its failure marker)."""
+def _record(env: Any, task: TaskSpec, idx: int, cfg: DemoConfig, out: str) -> bool:
+    """Record one demonstration's states (or its failure marker); True if the expert succeeded."""
     from lada.sim.base import make_expert
 
-    task, idx, cfg, out = job
-    env = _env_for(task, cfg.render_options())
     _reset(env, idx, cfg.seed)
     scene = env.get_scene() if hasattr(env, "get_scene") else np.zeros(0)
     try:
@@ -201,9 +200,9 @@ def _record_job(job: tuple[TaskSpec, int, DemoConfig, str]) -> tuple[str, int, b
     path = state_path(Path(out), task, idx)
     if ep is None:
         _save_json(path.with_suffix(".failed.json"), {"task": task.name, "idx": idx, "reason": reason})
-        return task.name, idx, False
+        return False
     _save_npz(path, **ep, scene=scene, seed=np.int64(cfg.seed + idx), instruction=np.array(task.instruction))
-    return task.name, idx, True
+    return True
 
 
 def _encode(frames: np.ndarray, encoding: str, quality: int) -> tuple[np.ndarray, np.ndarray]:
@@ -224,10 +223,8 @@ def _split(data: np.ndarray, offsets: np.ndarray) -> list[bytes]:
     return [data[offsets[i]:offsets[i + 1]].tobytes() for i in range(len(offsets) - 1)]
 
 
-def _render_job(job: tuple[TaskSpec, int, DemoConfig, str]) -> tuple[str, int, bool]:
-    """Worker: render one saved demonstration's states every ``frame_stride`` steps."""
-    task, idx, cfg, out = job
-    env = _env_for(task, cfg.render_options())
+def _render(env: Any, task: TaskSpec, idx: int, cfg: DemoConfig, out: str) -> None:
+    """Render one saved demonstration's states every ``frame_stride`` steps into its frames file."""
     with np.load(state_path(Path(out), task, idx), allow_pickle=False) as z:
         states = z["states"][:: cfg.frame_stride]
         if "scene" in z.files and hasattr(env, "set_scene"):
@@ -244,7 +241,26 @@ def _render_job(job: tuple[TaskSpec, int, DemoConfig, str]) -> tuple[str, int, b
             arrays[f"{key}_bytes"], arrays[f"{key}_offsets"] = _encode(np.stack(fs), cfg.image_encoding,
                                                                       cfg.jpeg_quality)
     _save_npz(frames_path(Path(out), task, idx, cfg), **arrays)
-    return task.name, idx, True
+
+
+def _demo_job(job: tuple[TaskSpec, int, DemoConfig, str]) -> tuple[str, int, bool | None, bool]:
+    """Worker: one episode's missing steps, recording then rendering, in this process's env.
+
+    One job per episode rather than a pool per phase: the render of an episode reuses the env that
+    recorded it (set state, ``forward()``, render is the same path either way, so the frames are
+    the ones a fresh env renders), so each worker builds its env and pays its start-up once per
+    task instead of once per phase. Returns (task name, index, recorded: True/False, or None when
+    already recorded earlier, rendered)."""
+    task, idx, cfg, out = job
+    env = _env_for(task, cfg.render_options())
+    path = state_path(Path(out), task, idx)
+    recorded = None
+    if not path.exists() and not path.with_suffix(".failed.json").exists():
+        recorded = _record(env, task, idx, cfg, out)
+    rendered = path.exists() and not frames_path(Path(out), task, idx, cfg).exists()
+    if rendered:
+        _render(env, task, idx, cfg, out)
+    return task.name, idx, recorded, rendered
 
 
 def _map(fn: Callable, jobs: list, workers: int, progress: Callable[[str, Any], None] | None,
@@ -280,12 +296,22 @@ def generate(suite: str, out: str | Path, cfg: DemoConfig = DemoConfig(), task_i
     if task_ids is not None and len(tasks) != len(set(task_ids)):
         raise ValueError(f"{suite}: task ids {task_ids} not all in the suite")
     _check_resume(out, cfg)
-    rec_jobs = [(t, i, cfg, str(out)) for t in tasks for i in range(cfg.per_task)
-                if not state_path(out, t, i).exists() and not state_path(out, t, i).with_suffix(".failed.json").exists()]
-    _map(_record_job, rec_jobs, cfg.workers, progress, "record")
-    ok = [(t, i) for t in tasks for i in range(cfg.per_task) if state_path(out, t, i).exists()]
-    ren_jobs = [(t, i, cfg, str(out)) for t, i in ok if not frames_path(out, t, i, cfg).exists()]
-    _map(_render_job, ren_jobs, cfg.workers, progress, "render")
+
+    def todo(t: TaskSpec, i: int) -> bool:
+        state = state_path(out, t, i)
+        if state.exists():
+            return not frames_path(out, t, i, cfg).exists()
+        return not state.with_suffix(".failed.json").exists()
+
+    def report(_: str, r: tuple[str, int, bool | None, bool]) -> None:
+        name, idx, recorded, rendered = r
+        if progress and recorded is not None:
+            progress("record", (name, idx, recorded))
+        if progress and rendered:
+            progress("render", (name, idx, True))
+
+    jobs = [(t, i, cfg, str(out)) for t in tasks for i in range(cfg.per_task) if todo(t, i)]
+    _map(_demo_job, jobs, cfg.workers, report, "demo")
     stats = write_rlds(suite, out, tasks, cfg)
     _save_json(out / "demos_stats.json", stats)
     return stats

@@ -125,6 +125,7 @@ class LiberoEnv(RobosuiteSceneMixin):
         if not 0 <= init_index < len(self.init_states):
             raise IndexError(f"{self.task.name}: init index {init_index} outside [0, {len(self.init_states)})")
         self._env.reset()
+        self._clear_gripper_commands()
         self._env.set_init_state(self.init_states[init_index])
         self.init_index = init_index
 
@@ -135,6 +136,7 @@ class LiberoEnv(RobosuiteSceneMixin):
         """
         np.random.seed(seed)
         self._env.reset()
+        self._clear_gripper_commands()
         self.init_index = None
 
     def get_scene(self) -> np.ndarray:
