@@ -1,12 +1,16 @@
 """Training step fed by the real loader vs the same step fed by batches already in memory.
 
-Builds a small labelled frames directory (scripted RLDS -> ingest -> label, JPEG 128²), then
-times ``steps`` pretraining steps of the default tiny model (imitation loss on the primitive
-heads) (a) pulling batches from ``PretrainDataset`` through a DataLoader with ``--workers``
-workers (image decoding in the workers) and (b) from a list of pre-collated batches. Target:
-(a) / (b) <= 1.1.
+Builds a small labelled frames directory (scripted RLDS -> ingest -> label, JPEG at the model's
+input size), then times pretraining steps of the default tiny model (imitation loss on the
+primitive heads) (a) pulling batches from ``PretrainDataset`` through a DataLoader with
+``--workers`` workers (0: decoding in the training process, the default of ``RunConfig.num_workers``)
+and (b) from a list of pre-collated batches. Target: (a) / (b) <= 1.1.
 
-    .venv/bin/python benchmarks/loader.py [--steps 20] [--batch 32] [--workers 1]
+This machine's speed drifts by 20-40 % between runs of a minute, so (a) and (b) are measured in
+alternating rounds of ``--steps`` steps each and the ratio is total (a) time over total (b) time;
+the per-round ratios are printed too.
+
+    .venv/bin/python benchmarks/loader.py [--rounds 6] [--steps 10] [--batch 32] [--workers 0]
 """
 
 from __future__ import annotations
@@ -49,10 +53,11 @@ def build_frames(root: Path, episodes: int, size: int) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--rounds", type=int, default=6)
+    ap.add_argument("--steps", type=int, default=10, help="steps of each kind per round")
     ap.add_argument("--batch", type=int, default=32)
-    ap.add_argument("--workers", type=int, default=1)
-    ap.add_argument("--episodes", type=int, default=60)
+    ap.add_argument("--workers", type=int, default=0)
+    ap.add_argument("--episodes", type=int, default=120)
     args = ap.parse_args()
     torch.manual_seed(0)
     torch.set_num_threads(max(1, torch.get_num_threads()))
@@ -80,23 +85,30 @@ def main() -> None:
                             persistent_workers=args.workers > 0, prefetch_factor=4 if args.workers else None)
         it = iter(loader)
         cached = [next(it) for _ in range(args.steps)]          # also warms the workers up
-        assert args.episodes * 40 >= (2 * args.steps + 1) * args.batch, "one epoch must cover both timings"
+        need = (args.rounds + 1) * args.steps * args.batch
+        assert args.episodes * 40 >= need, "one epoch must cover every timed loader step"
         step(cached[0])                                         # warm up the model
-        t0 = time.perf_counter()
-        for b in cached:
-            step(b)
-        t_mem = time.perf_counter() - t0
-
         # Steady state: keep pulling from the same iterator, as a training loop does. (A fresh
         # ``iter(loader)`` restarts the epoch and refills the shuffle buffer: a once-per-epoch
         # cost that a short benchmark would otherwise charge to every step.)
-        t0 = time.perf_counter()
-        for _ in range(args.steps):
-            step(next(it))
-        t_load = time.perf_counter() - t0
-    print(f"tiny model, batch {args.batch}, {args.steps} steps, {args.workers} loader workers")
-    print(f"in-memory batches: {t_mem / args.steps * 1e3:.1f} ms/step; real loader: "
-          f"{t_load / args.steps * 1e3:.1f} ms/step; ratio {t_load / t_mem:.3f} (target <= 1.1)")
+        t_mem, t_load, rounds = 0.0, 0.0, []
+        for _ in range(args.rounds):
+            t0 = time.perf_counter()
+            for b in cached:
+                step(b)
+            m = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            for _ in range(args.steps):
+                step(next(it))
+            lo = time.perf_counter() - t0
+            t_mem, t_load = t_mem + m, t_load + lo
+            rounds.append(lo / m)
+    n = args.rounds * args.steps
+    print(f"tiny model, batch {args.batch}, {args.rounds} rounds x {args.steps} steps each way, "
+          f"{args.workers} loader workers")
+    print("per-round ratios: " + " ".join(f"{r:.3f}" for r in rounds))
+    print(f"in-memory batches: {t_mem / n * 1e3:.1f} ms/step; real loader: "
+          f"{t_load / n * 1e3:.1f} ms/step; ratio {t_load / t_mem:.3f} (target <= 1.1)")
 
 
 if __name__ == "__main__":

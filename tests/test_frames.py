@@ -181,3 +181,31 @@ def test_decode_cache_gives_the_same_stream_decodes_once_and_keeps_its_budget(so
     assert 0 < len(small._decoded) < len(plain[0]) and small._cached_bytes <= small.decode_cache_bytes
     with pytest.raises(ValueError, match="decode_cache_mb"):
         mk(-1)
+
+
+@pytest.mark.parametrize("mode,fmt", [("RGB", "JPEG"), ("L", "JPEG"), ("CMYK", "JPEG"), ("RGB", "PNG")])
+def test_decode_resize_gives_pils_pixels_for_every_format(mode, fmt):
+    """The torchvision fast path for RGB JPEG must give the pixels PIL gives (it feeds training,
+    and the evaluation frames are never JPEG-decoded); other formats take PIL's path."""
+    import io
+
+    from PIL import Image
+
+    from lada.data.frames import decode_resize
+
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[0:96, 0:96]
+    rgb = np.stack([xx * 2, yy * 2, (xx + yy) % 256], -1).astype(np.uint8)
+    rgb = np.clip(rgb.astype(int) + rng.integers(-20, 20, rgb.shape), 0, 255).astype(np.uint8)
+    buf = io.BytesIO()
+    Image.fromarray(rgb).convert(mode).save(buf, format=fmt)
+    data = buf.getvalue()
+    for size in (96, 64):
+        with Image.open(io.BytesIO(data)) as im:
+            im = im.convert("RGB")
+            expected = np.asarray(im if im.size == (size, size) else im.resize((size, size), Image.BILINEAR))
+        got = decode_resize(data, size)
+        assert got.dtype == torch.uint8 and tuple(got.shape) == (size, size, 3)
+        np.testing.assert_array_equal(got.numpy(), expected)
+    with pytest.raises(Exception):
+        decode_resize(b"\xff\xd8 not a jpeg", 64)
