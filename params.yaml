@@ -109,15 +109,15 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
   optim: {lr: 0.001, warmup_steps: 20}
   freeze: none                   # model.freeze for fine-tuning only (as the paper). Freezing the
                                  # text tower is ~8% faster a step but ended higher: held-out L1 ratio
-                                 # LIBERO (900 steps) 0.545 frozen, 0.526 not; MimicGen 0.598, 0.581
+                                 # LIBERO 0.536 frozen, 0.500 not (1200 steps); MimicGen 0.598, 0.581
   augment: {enabled: false}      # at this data scale augmentation under-fits: with it the same run
                                  # ends at 0.69 instead of 0.50. Paper: the OpenVLA augmentation
   benchmarks:
     libero:                      # multi-task over the four LIBERO suites
       chunk: 8
-      steps: 900                 # lada held-out L1 ratio on the session-8 data: 0.513 at 1200 steps
-                                 # (text frozen), 0.526 at 900 (not frozen); 1200 put the default run
-                                 # over its 45-min budget
+      steps: 1200                # lada held-out L1 ratio on the d381220 run's data: 0.673 at 900
+                                 # steps, 0.500 at 1200 (0.536 at 1200 with the text frozen). The held-
+                                 # out split is 2 episodes: on the data before, 900 read 0.526
       sources:
         libero_spatial: data/labelled/libero_spatial
         libero_object: data/labelled/libero_object
