@@ -66,9 +66,8 @@ def test_episode_does_not_depend_on_the_episode_before(env):
     env.reset(0)
     again = [env.step(wait) or env.get_state() for _ in range(3)]
     np.testing.assert_array_equal(np.stack(again), np.stack(after_fresh_reset))
-    for seed in (3, 3):                                   # demonstrations' random scenes, likewise
-        env.reset_random(seed)
-        env.step(np.array([0, 0, 0, 0, 0, 0, 1.0]))
+    env.reset_random(3)                                   # demonstrations' random scenes, likewise
+    env.step(np.array([0, 0, 0, 0, 0, 0, 1.0]))
     env.reset_random(3)
     first = env.step(wait) or env.get_state()
     env.reset_random(3)

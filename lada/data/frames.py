@@ -59,7 +59,7 @@ def decode_resize(data: bytes, size: int) -> torch.Tensor:
     """Encoded image bytes -> (size, size, 3) uint8 tensor.
 
     A 3-channel JPEG is decoded by torchvision's libjpeg-turbo binding: the same pixels as PIL's
-    decoder (all 2762 default-profile frames checked equal) at 0.26 instead of 0.46 ms a 128²
+    decoder (all 9043 default-profile frames checked equal, at 64² and 128²) at 0.26 instead of 0.46 ms a 128²
     frame, because PIL parses the JPEG markers in Python. Anything else (PNG, grayscale or CMYK
     JPEG, undecodable bytes) and the resize go through PIL, as before."""
     from PIL import Image

@@ -124,8 +124,7 @@ class LiberoEnv(RobosuiteSceneMixin):
     def reset(self, init_index: int) -> None:
         if not 0 <= init_index < len(self.init_states):
             raise IndexError(f"{self.task.name}: init index {init_index} outside [0, {len(self.init_states)})")
-        self._env.reset()
-        self._clear_gripper_commands()
+        self._reset_raw()
         self._env.set_init_state(self.init_states[init_index])
         self.init_index = init_index
 
@@ -135,8 +134,7 @@ class LiberoEnv(RobosuiteSceneMixin):
         Demonstrations use these so that training scenes are not the 50 evaluation init states.
         """
         np.random.seed(seed)
-        self._env.reset()
-        self._clear_gripper_commands()
+        self._reset_raw()
         self.init_index = None
 
     def get_scene(self) -> np.ndarray:

@@ -12,15 +12,16 @@ from lada.sim.render import set_flat_state
 
 
 class RobosuiteSceneMixin:
-    def _clear_gripper_commands(self) -> None:
-        """Zero each gripper's command state, as a freshly built env has it.
+    def _reset_raw(self) -> None:
+        """robosuite's reset, then each gripper's command state zeroed, as a freshly built env has it.
 
         robosuite's gripper models integrate their command (``current_action`` moves by ``speed``
         a step towards the sign of the action) and only set it at construction, so with
         ``hard_reset=False`` an episode began from the previous episode's last gripper command:
         a rollout or recording depended on which episode the worker ran before (after a closed-
-        gripper episode the next one's first wait step differed by 0.09 in the flat state). Called
-        after every reset, it makes an episode a function of its task, init state and actions."""
+        gripper episode the next one's first wait step differed by 0.09 in the flat state). Used
+        by every reset, it makes an episode a function of its task, init state and actions."""
+        self._env.reset()
         for robot in self.raw.robots:
             grippers = robot.gripper.values() if isinstance(robot.gripper, dict) else [robot.gripper]
             for g in grippers:

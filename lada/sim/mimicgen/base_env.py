@@ -176,8 +176,7 @@ class MimicGenSimEnv(RobosuiteSceneMixin):
 
     def reset(self, init_index: int) -> None:
         self._env.set_pending_init(self.init_state(init_index))
-        self._env.reset()
-        self._clear_gripper_commands()
+        self._reset_raw()
         self.init_index = init_index
 
     def reset_random(self, seed: int) -> None:
@@ -190,8 +189,7 @@ class MimicGenSimEnv(RobosuiteSceneMixin):
 
         one = sample_init_states(self.task.suite, 1, [DEMO_SALT, int(seed)])
         self._env.set_pending_init({k: v[0] for k, v in one.items()})
-        self._env.reset()
-        self._clear_gripper_commands()
+        self._reset_raw()
         self.init_index = None
 
     def step(self, action: np.ndarray) -> bool:
