@@ -1,8 +1,9 @@
-"""Evaluator throughput on LIBERO, three ratios measured in one run (CPU, MUJOCO_GL=egl).
+"""Evaluator throughput on LIBERO, four ratios measured in one run (CPU, MUJOCO_GL=egl).
 
 1. evaluator (constant policy, in-process) vs a bare ``env.step`` loop with the same renders (target >= 0.9)
 2. render on query with K=8 vs rendering every step (target >= 4x)
-3. 2 workers vs 1, episodes per second including worker start-up (target >= 1.7x; needs 2 idle cores),
+3. our control step vs robosuite's ``env.step`` (the same simulation, bit for bit; no target)
+4. 2 workers vs 1, episodes per second including worker start-up (target >= 1.7x; needs 2 idle cores),
    with the evaluator's default thread split and with one thread per worker
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/rollout.py [--episodes 4] [--max-steps 40]
@@ -40,6 +41,22 @@ def bare_loop(env, task, episodes: int, max_steps: int, render_every: int) -> tu
     return time.perf_counter() - t0, steps, renders
 
 
+def step_speedup(env, task, rounds: int, steps: int) -> float:
+    """robosuite's own ``env.step`` vs ours (``_step_raw``, the same simulation less the redundant
+    forward and the observables), in alternating rounds from the same init states -> time ratio."""
+    wait = np.asarray(task.protocol.wait_action, dtype=np.float64)
+    t = {"robosuite": 0.0, "ours": 0.0}
+    for r in range(rounds):
+        for which in t:
+            env.reset(r)
+            step = env.raw.step if which == "robosuite" else env.step
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                step(wait)
+            t[which] += time.perf_counter() - t0
+    return t["robosuite"] / t["ours"]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--episodes", type=int, default=4)
@@ -63,10 +80,16 @@ def main() -> None:
         res["evaluator_vs_bare"] = t_bare / t_eval
         res["bare_steps_per_s"] = steps / t_bare
         res["bare_renders_per_s"] = renders / t_bare
-        t_every, steps_e, renders_e = bare_loop(env, task, max(1, n // 2), args.max_steps, 1)
-        t_query, _, _ = bare_loop(env, task, max(1, n // 2), args.max_steps, 8)
+        # Alternating one-episode rounds: this machine drifts 20-40% between runs a minute apart.
+        t_every = t_query = 0.0
+        renders_e = 0
+        for _ in range(max(1, n // 2)):
+            t, _, r = bare_loop(env, task, 1, args.max_steps, 1)
+            t_every, renders_e = t_every + t, renders_e + r
+            t_query += bare_loop(env, task, 1, args.max_steps, 8)[0]
         res["render_on_query_speedup"] = t_every / t_query
         res["render_every_step_renders_per_s"] = renders_e / t_every
+        res["fast_step_speedup"] = step_speedup(env, task, rounds=6, steps=40)
         # Worker scaling, twice. (a) The evaluator's default split of the cores: one worker gets
         # both cores (llvmpipe renders on 2 threads), two workers one each, so the ratio counts
         # only what rendering on one thread leaves idle. (b) One thread per worker whatever the

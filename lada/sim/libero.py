@@ -167,8 +167,8 @@ class LiberoEnv(RobosuiteSceneMixin):
             raise ValueError(f"{self.task.name}: action must have shape (7,), got {a.shape}")
         if not np.all(np.isfinite(a)):
             raise ValueError(f"{self.task.name}: non-finite action {a}")
-        _, _, done, _ = self._env.step(a)
-        return bool(done)
+        self._step_raw(a)
+        return bool(self.raw._check_success())      # LIBERO's step: done = the task's goal holds
 
     def render(self) -> dict[str, np.ndarray]:
         """camera -> (H, W, 3) uint8 in the policy's orientation, of the current state."""

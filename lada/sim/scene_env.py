@@ -27,6 +27,35 @@ class RobosuiteSceneMixin:
             for g in grippers:
                 g.current_action = np.zeros(g.dof)
 
+    def _step_raw(self, action: np.ndarray) -> None:
+        """One control step of the robosuite env: robosuite 1.4's ``MujocoEnv.step`` less two parts
+        whose results nobody reads, bit-for-bit the same simulation (``tests/test_libero.py``).
+
+        - robosuite forwards the state before each substep's controller call, and the OSC
+          controller's ``update`` forwards the same, unchanged state again before it reads any of
+          it. ``mj_forward`` only derives quantities from the state (the solver's warm start is
+          written by ``mj_step`` alone), so the first of the two is redundant -- except on the
+          first substep, where the controller may skip its update (it has just been built by a
+          reset) and the state may have been written since (an init state): that one is kept.
+        - The observables (sampled every substep) and the observation dict: our envs run without
+          camera observations and read the robot's state from ``sim`` (``robot_state``).
+        Together they were a fifth of a step's time (``benchmarks/rollout.py``, ``fast_step_speedup``).
+        Callers still get the env's ``_post_action`` bookkeeping, the only place with side effects
+        (LIBERO's object-state updates, robosuite's episode termination flag)."""
+        env = self.raw
+        if env.done:
+            raise ValueError("executing action in terminated episode")
+        env.timestep += 1
+        policy_step = True       # the controller takes a new goal on a policy step's first substep only
+        for _ in range(int(env.control_timestep / env.model_timestep)):
+            if policy_step:
+                env.sim.forward()
+            env._pre_action(action, policy_step)
+            env.sim.step()
+            policy_step = False
+        env.cur_time += env.control_timestep
+        env._post_action(action)
+
     @property
     def renders(self) -> int:
         return 0 if self._renderer is None else self._renderer.renders

@@ -196,7 +196,7 @@ class MimicGenSimEnv(RobosuiteSceneMixin):
         a = np.asarray(action, dtype=np.float64).reshape(-1)
         if a.shape != (7,) or not np.all(np.isfinite(a)):
             raise ValueError(f"{self.task.suite}: action must be a finite (7,) array, got {a}")
-        self._env.step(a)
+        self._step_raw(a)
         return self.success()
 
     def _get_renderer(self) -> Any:

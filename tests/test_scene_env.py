@@ -1,0 +1,46 @@
+"""RobosuiteSceneMixin._step_raw, the control step every LIBERO and MimicGen env takes: it leaves out
+robosuite's redundant forward and its unused observables, so it must simulate exactly what
+robosuite's own ``env.step`` does, through resets, init states and scripted experts' contacts."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from lada.sim.base import get_suite, make_env, make_expert  # noqa: E402
+
+
+def _episode(env, expert, init: int, steps: int, robosuite_step: bool) -> tuple[np.ndarray, list[bool]]:
+    """Reset to ``init`` and run the expert ``steps`` steps -> (states (T, S), done flags)."""
+    env.reset(init)
+    expert.reset(env)
+    states, dones = [], []
+    for _ in range(steps):
+        a = expert.act(env)
+        if robosuite_step:                       # robosuite 1.4's own MujocoEnv.step
+            env.raw.step(a)
+            done = env.success()
+        else:
+            done = env.step(a)
+        states.append(env.get_state())
+        dones.append(done)
+    return np.stack(states), dones
+
+
+@pytest.mark.parametrize("suite, steps", [("libero_object", 120), ("Stack_D0", 120), ("Coffee_D0", 60)])
+def test_our_step_simulates_exactly_what_robosuites_step_does(suite, steps):
+    task = get_suite(suite)[0]
+    env, expert = make_env(task), make_expert(task)
+    try:
+        for init in (0, 1):          # the second episode follows a reset of a used env
+            ours, done_ours = _episode(env, expert, init, steps, robosuite_step=False)
+            theirs, done_theirs = _episode(env, expert, init, steps, robosuite_step=True)
+            np.testing.assert_array_equal(ours, theirs)
+            assert done_ours == done_theirs
+            assert np.abs(ours[-1] - ours[0]).max() > 1e-3          # the expert did move the scene
+    finally:
+        env.close()
