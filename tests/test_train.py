@@ -85,6 +85,29 @@ def test_pretrain_end_to_end_logs_and_metrics(tmp_path):
     assert (tmp_path / "checkpoints" / "last.pt").is_file() and (tmp_path / "model.pt").is_file()
 
 
+def test_heldout_balanced_accuracy_scores_a_constant_predictor_at_chance(tmp_path, monkeypatch):
+    """Every head predicting class 0: plain accuracy = class 0's share, balanced accuracy = the
+    mean recall over the classes present = 1/C_present if class 0 is among them, else 0."""
+    from lada.model import LadaModel
+
+    def always_zero(self, A):
+        sizes = self.spec.sizes()
+        return {n: torch.nn.functional.one_hot(torch.zeros(len(A), dtype=torch.long), sizes[n]).float()
+                for n in ("translation", "rotation", "gripper")}
+
+    monkeypatch.setattr(LadaModel, "primitive_logits", always_zero)
+    held = PretrainItems(40, seed=3)
+    h = pretrain(PretrainConfig(steps=1, **{**TINY, "eval_batches": 5}), tmp_path, train_data=PretrainItems(8),
+                 heldout_data=held)["heldout"]
+    assert h["samples"] == 40
+    for n, ids in held.ids.items():
+        classes = np.unique(ids)
+        assert h["balanced_chance"][n] == pytest.approx(1 / len(classes))
+        assert h["primitive_accuracy"][n] == pytest.approx(np.mean(ids == 0))
+        assert h["balanced_accuracy"][n] == pytest.approx(1 / len(classes) if 0 in classes else 0.0)
+    assert len(np.unique(held.ids["translation"])) > 1            # the check is not vacuous
+
+
 def test_clip_rt_pretrain_reports_class_and_primitive_accuracy(tmp_path):
     m = pretrain(PretrainConfig(variant="clip_rt", steps=1, **TINY), tmp_path, train_data=PretrainItems(16),
                  heldout_data=PretrainItems(8, seed=1))

@@ -243,6 +243,15 @@ def _render(env: Any, task: TaskSpec, idx: int, cfg: DemoConfig, out: str) -> No
     _save_npz(frames_path(Path(out), task, idx, cfg), **arrays)
 
 
+def _todo(out: Path, task: TaskSpec, idx: int, cfg: DemoConfig) -> str | None:
+    """What one episode still needs: "record" (neither its states nor its failure marker exist),
+    "render" (states without frames for ``cfg``'s pixel options), or None (done, or failed)."""
+    state = state_path(out, task, idx)
+    if state.exists():
+        return None if frames_path(out, task, idx, cfg).exists() else "render"
+    return None if state.with_suffix(".failed.json").exists() else "record"
+
+
 def _demo_job(job: tuple[TaskSpec, int, DemoConfig, str]) -> tuple[str, int, bool | None, bool]:
     """Worker: one episode's missing steps, recording then rendering, in this process's env.
 
@@ -253,11 +262,8 @@ def _demo_job(job: tuple[TaskSpec, int, DemoConfig, str]) -> tuple[str, int, boo
     already recorded earlier, rendered)."""
     task, idx, cfg, out = job
     env = _env_for(task, cfg.render_options())
-    path = state_path(Path(out), task, idx)
-    recorded = None
-    if not path.exists() and not path.with_suffix(".failed.json").exists():
-        recorded = _record(env, task, idx, cfg, out)
-    rendered = path.exists() and not frames_path(Path(out), task, idx, cfg).exists()
+    recorded = _record(env, task, idx, cfg, out) if _todo(Path(out), task, idx, cfg) == "record" else None
+    rendered = _todo(Path(out), task, idx, cfg) == "render"      # recorded now or before, not yet rendered
     if rendered:
         _render(env, task, idx, cfg, out)
     return task.name, idx, recorded, rendered
@@ -297,12 +303,6 @@ def generate(suite: str, out: str | Path, cfg: DemoConfig = DemoConfig(), task_i
         raise ValueError(f"{suite}: task ids {task_ids} not all in the suite")
     _check_resume(out, cfg)
 
-    def todo(t: TaskSpec, i: int) -> bool:
-        state = state_path(out, t, i)
-        if state.exists():
-            return not frames_path(out, t, i, cfg).exists()
-        return not state.with_suffix(".failed.json").exists()
-
     def report(_: str, r: tuple[str, int, bool | None, bool]) -> None:
         name, idx, recorded, rendered = r
         if progress and recorded is not None:
@@ -310,7 +310,7 @@ def generate(suite: str, out: str | Path, cfg: DemoConfig = DemoConfig(), task_i
         if progress and rendered:
             progress("render", (name, idx, True))
 
-    jobs = [(t, i, cfg, str(out)) for t in tasks for i in range(cfg.per_task) if todo(t, i)]
+    jobs = [(t, i, cfg, str(out)) for t in tasks for i in range(cfg.per_task) if _todo(out, t, i, cfg)]
     _map(_demo_job, jobs, cfg.workers, report, "demo")
     stats = write_rlds(suite, out, tasks, cfg)
     _save_json(out / "demos_stats.json", stats)
