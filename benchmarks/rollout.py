@@ -1,7 +1,8 @@
 """Evaluator throughput on LIBERO, four ratios measured in one run (CPU, MUJOCO_GL=egl).
 
 1. evaluator (constant policy, in-process) vs a bare ``env.step`` loop with the same renders (target >= 0.9)
-2. render on query with K=8 vs rendering every step (target >= 4x)
+2. render on query with K=8 vs rendering every step (target >= 4x), beside the bound that a step's and a
+   frame's cost put on it
 3. our control step vs robosuite's ``env.step`` (the same simulation, bit for bit; no target)
 4. 2 workers vs 1, episodes per second including worker start-up (target >= 1.7x; needs 2 idle cores),
    with the evaluator's default thread split and with one thread per worker
@@ -57,6 +58,23 @@ def step_speedup(env, task, rounds: int, steps: int) -> float:
     return t["robosuite"] / t["ours"]
 
 
+def step_and_frame_ms(env, task, rounds: int = 5) -> tuple[float, float]:
+    """Alternating rounds of 40 steps and 10 renders -> (ms a step, ms a frame). With them,
+    (step + frame) / (step + frame / K) is the most rendering once per K-action chunk can gain."""
+    wait = np.asarray(task.protocol.wait_action, dtype=np.float64)
+    t_step = t_frame = 0.0
+    for r in range(rounds):
+        env.reset(r)
+        t0 = time.perf_counter()
+        for _ in range(40):
+            env.step(wait)
+        t1 = time.perf_counter()
+        for _ in range(10):
+            env.render()
+        t_step, t_frame = t_step + t1 - t0, t_frame + time.perf_counter() - t1
+    return 1e3 * t_step / (40 * rounds), 1e3 * t_frame / (10 * rounds)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--episodes", type=int, default=4)
@@ -90,6 +108,8 @@ def main() -> None:
         res["render_on_query_speedup"] = t_every / t_query
         res["render_every_step_renders_per_s"] = renders_e / t_every
         res["fast_step_speedup"] = step_speedup(env, task, rounds=6, steps=40)
+        res["step_ms"], res["frame_ms"] = step_and_frame_ms(env, task)
+        res["render_on_query_bound"] = (res["step_ms"] + res["frame_ms"]) / (res["step_ms"] + res["frame_ms"] / 8)
         # Worker scaling, twice. (a) The evaluator's default split of the cores: one worker gets
         # both cores (llvmpipe renders on 2 threads), two workers one each, so the ratio counts
         # only what rendering on one thread leaves idle. (b) One thread per worker whatever the
