@@ -124,7 +124,10 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
         libero_goal: data/labelled/libero_goal
         libero_10: data/labelled/libero_10
     mimicgen:                    # multi-task over the nine MimicGen variants
-      chunk: 4
+      chunk: 4                   # finetune.steps (600): a throw-away 1200-step run on the d88422d data
+                                 # read a held-out L1 ratio of 0.605 against 0.603: a plateau. Per dim
+                                 # (model / mean action): translation 0.91 0.91 1.00, rotation 1.01
+                                 # 0.96 0.82, gripper 0.28 -- the arm's motion is not learned here
       sources:
         Coffee_D0: data/labelled/Coffee_D0
         Coffee_D1: data/labelled/Coffee_D1
