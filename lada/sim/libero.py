@@ -168,7 +168,7 @@ class LiberoEnv(RobosuiteSceneMixin):
         if not np.all(np.isfinite(a)):
             raise ValueError(f"{self.task.name}: non-finite action {a}")
         self._step_raw(a)
-        return bool(self.raw._check_success())      # LIBERO's step: done = the task's goal holds
+        return self.success()                       # LIBERO's step: done = the task's goal holds
 
     def render(self) -> dict[str, np.ndarray]:
         """camera -> (H, W, 3) uint8 in the policy's orientation, of the current state."""

@@ -29,7 +29,7 @@ class RobosuiteSceneMixin:
 
     def _step_raw(self, action: np.ndarray) -> None:
         """One control step of the robosuite env: robosuite 1.4's ``MujocoEnv.step`` less two parts
-        whose results nobody reads, bit-for-bit the same simulation (``tests/test_libero.py``).
+        whose results nobody reads, bit-for-bit the same simulation (``tests/test_scene_env.py``).
 
         - robosuite forwards the state before each substep's controller call, and the OSC
           controller's ``update`` forwards the same, unchanged state again before it reads any of

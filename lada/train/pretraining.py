@@ -4,10 +4,11 @@ Held-out evaluation: per-head primitive accuracy against the majority-class rate
 labels (the best constant predictor); per-head balanced accuracy (the mean of the per-class recalls
 over the classes present) against its chance level 1/C_present, which is what any constant
 predictor scores -- the measure that still says something where one class holds most samples
-(the rotation head's "no rotation", ~75% of the default data, so 2x majority would exceed 1); and action–primitive retrieval (top-1 of the sample's own
-description among the batch's distinct descriptions) against always guessing the batch's most
-frequent description. CLIP-RT* has no primitive heads: its primitive accuracy is that of the
-primitives of its decoded class action (and its class accuracy is reported too).
+(the rotation head's "no rotation", ~75% of the default data, so 2x majority would exceed 1); and
+action–primitive retrieval (top-1 of the sample's own description among the batch's distinct
+descriptions) against always guessing the batch's most frequent description. CLIP-RT* has no
+primitive heads: its primitive accuracy is that of the primitives of its decoded class action (and
+its class accuracy is reported too).
 """
 
 from __future__ import annotations
@@ -55,7 +56,6 @@ def evaluate(objective: PretrainObjective, data: Any, cfg: PretrainConfig, batch
     objective.eval()
     dev = next(objective.parameters()).device
     sizes = spec.sizes()
-    correct = {n: torch.zeros((), dtype=torch.float64) for n in PRIMITIVES}
     hist = {n: torch.zeros(sizes[n], dtype=torch.float64) for n in PRIMITIVES}
     hits = {n: torch.zeros(sizes[n], dtype=torch.float64) for n in PRIMITIVES}     # per-class correct
     counts = torch.zeros(5, dtype=torch.float64)       # samples, retrieval hits, retrieval majority, class hits, ·
@@ -79,7 +79,6 @@ def evaluate(objective: PretrainObjective, data: Any, cfg: PretrainConfig, batch
             counts[3] += (cls == batch["motion_class"]).sum()
             class_hist += torch.bincount(batch["motion_class"], minlength=50).double()
         for n in PRIMITIVES:
-            correct[n] += (pred[n] == y[n]).sum()
             hist[n] += torch.bincount(y[n], minlength=sizes[n]).double()
             hits[n] += torch.bincount(y[n][pred[n] == y[n]], minlength=sizes[n]).double()
         uniq: dict[str, int] = {}
@@ -89,27 +88,18 @@ def evaluate(objective: PretrainObjective, data: Any, cfg: PretrainConfig, batch
         counts[0] += len(own)
         counts[1] += (sims.argmax(1).cpu() == own).sum()
         counts[2] += torch.bincount(own).max()
-    flat = torch.cat([counts, class_hist] + [torch.stack([correct[n]]) for n in PRIMITIVES] + [hist[n] for n in PRIMITIVES]
-                     + [hits[n] for n in PRIMITIVES])
+    flat = torch.cat([counts, class_hist] + [hist[n] for n in PRIMITIVES] + [hits[n] for n in PRIMITIVES])
     flat = D.sum_over_ranks(flat)
     counts, class_hist = flat[:5], flat[5:55]
-    off = 55
-    for n in PRIMITIVES:
-        correct[n] = flat[off]
-        off += 1
-    for n in PRIMITIVES:
-        hist[n] = flat[off:off + sizes[n]]
-        off += sizes[n]
-    for n in PRIMITIVES:
-        hits[n] = flat[off:off + sizes[n]]
-        off += sizes[n]
+    parts = flat[55:].split([sizes[n] for n in PRIMITIVES] * 2)
+    hist, hits = dict(zip(PRIMITIVES, parts[:len(PRIMITIVES)])), dict(zip(PRIMITIVES, parts[len(PRIMITIVES):]))
     present = {n: hist[n] > 0 for n in PRIMITIVES}
     total = float(counts[0])
     if total == 0:
         raise ValueError("held-out dataset is empty: no evaluation possible")
     out: dict[str, Any] = {
         "samples": int(total),
-        "primitive_accuracy": {n: float(correct[n]) / total for n in PRIMITIVES},
+        "primitive_accuracy": {n: float(hits[n].sum()) / total for n in PRIMITIVES},
         "majority_accuracy": {n: float(hist[n].max()) / total for n in PRIMITIVES},
         "balanced_accuracy": {n: float((hits[n][present[n]] / hist[n][present[n]]).mean()) for n in PRIMITIVES},
         "balanced_chance": {n: 1.0 / int(present[n].sum()) for n in PRIMITIVES},
