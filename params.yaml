@@ -94,7 +94,8 @@ pretrain:                        # lada.train.PretrainConfig; corpus = libero_90
   temperature: 0.07
   lam: 1.0
   eval_every: 100
-  eval_batches: 8
+  eval_batches: 32               # 1024 frames: the whole held-out split (681 frames of the default
+                                 # data). 8 batches read 256 of them (translation 0.219, majority 0.102)
   checkpoint_every: 100
   optim: {lr: 0.001, warmup_steps: 20}
 
@@ -104,7 +105,9 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
   steps: 600                     # LIBERO from the LaDA checkpoint, held-out L1 / mean-action L1:
                                  # 0.63 after 600 steps, 0.60 after 900 (no augmentation, text frozen)
   eval_every: 300
-  eval_batches: 8                # 256 frames: the whole held-out split of the default data
+  eval_batches: 32               # 1024 frames: every held-out frame of the default data (LIBERO 220,
+                                 # MimicGen 677: 8 batches read 256 of those, a 0.603 ratio against
+                                 # 0.642 on all of them)
   checkpoint_every: 300
   optim: {lr: 0.001, warmup_steps: 20}
   freeze: none                   # model.freeze for fine-tuning only (as the paper). Freezing the

@@ -19,6 +19,7 @@ from lada.train.augment import augment, center_crop, hsv_to_rgb, rgb_to_hsv  # n
 from lada.train.config import AugmentConfig, diff_keys  # noqa: E402
 from lada.train.data import BatchStream, collate  # noqa: E402
 from lada.train.loop import NonFiniteError, lr_factor  # noqa: E402
+from lada.train.finetuning import ACTION_DIMS  # noqa: E402
 from lada.train.normalize import compute_stats  # noqa: E402
 
 torch.set_num_threads(1)
@@ -150,7 +151,16 @@ def test_nonfinite_gradient_names_step_and_parameter(tmp_path, monkeypatch):
 def test_finetune_end_to_end_and_resume_refuses_other_config(tmp_path):
     cfg = FinetuneConfig(model={"chunk": 4}, steps=2, **TINY)
     m = finetune(cfg, tmp_path, train_data=FinetuneItems(16, chunk=4), heldout_data=FinetuneItems(8, chunk=4, seed=1))
-    assert m["heldout"]["l1"] > 0 and m["heldout"]["l1_mean_action"] > 0
+    h = m["heldout"]
+    assert h["l1"] > 0 and h["l1_mean_action"] > 0
+    # the per-dimension errors reconcile with the totals: l1 is their mean, l1_ratio their sums' ratio
+    dims = h["per_dim"]
+    assert list(dims) == list(ACTION_DIMS)
+    assert sum(d["l1"] for d in dims.values()) / 7 == pytest.approx(h["l1"], rel=1e-9)
+    assert sum(d["l1_mean_action"] for d in dims.values()) / 7 == pytest.approx(h["l1_mean_action"], rel=1e-9)
+    assert sum(d["l1"] for d in dims.values()) / sum(d["l1_mean_action"] for d in dims.values()) == \
+        pytest.approx(h["l1_ratio"], rel=1e-9)
+    assert len({d["l1"] for d in dims.values()}) > 1          # seven different errors, not one copied
     other = FinetuneConfig(model={"chunk": 4}, steps=2, **dict(TINY, optim={"warmup_steps": 1, "lr": 1e-2}))
     with pytest.raises(ValueError, match=r"differing keys: optim\.lr"):
         finetune(other, tmp_path, resume=True, train_data=FinetuneItems(16, chunk=4), heldout_data=FinetuneItems(8, chunk=4))

@@ -28,6 +28,8 @@ from lada.train.loop import Job, LogFn, run, seed_everything
 from lada.train.normalize import ActionNormalizer, compute_stats, merge_stats, read_stats
 from lada.train.objectives import FinetuneObjective, motion_class_targets
 
+# the canonical action's dimensions (lada.actions): end-effector delta position, delta rotation, gripper
+ACTION_DIMS = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
 # model keys a fine-tuning run may change relative to its pretraining checkpoint
 _FINETUNE_MODEL_KEYS = ("chunk", "freeze", "pretrained")
 # the action head and its input normalisation are fine-tuning's own: never taken from pretraining
@@ -100,6 +102,7 @@ def evaluate(objective: FinetuneObjective, data: Any, cfg: FinetuneConfig, norm:
     motion = objective.objective == "clip_rt"
     mean_norm = torch.as_tensor(norm.normalize(np.asarray(norm.stats["mean"], dtype=np.float32)))   # (7,)
     sums = torch.zeros(4, dtype=torch.float64)      # |err| model, |err| mean action, entries, gripper hits
+    dims = torch.zeros(2, 7, dtype=torch.float64)   # the same two error sums per action dimension
     crop = cfg.augment.crop_scale if cfg.augment.enabled else 1.0
     class_text = objective.model.encode_descriptions(objective.phrases) if motion else None
     for batch in eval_batches(data, batch_size, cfg.eval_batches, functools.partial(_collate, norm=norm, motion=motion)):
@@ -113,16 +116,21 @@ def evaluate(objective: FinetuneObjective, data: Any, cfg: FinetuneConfig, norm:
         else:
             pred = objective.model.predict_actions(A).float().cpu()
         m = mask[..., None].expand_as(target).double()
-        sums[0] += ((pred - target).abs() * m).sum()
-        sums[1] += ((mean_norm - target).abs() * m).sum()
+        err = torch.stack([(pred - target).abs() * m, (mean_norm - target).abs() * m])   # (2, n, K, 7)
+        dims += err.flatten(1, 2).sum(1)
+        sums[0:2] += err.sum((1, 2, 3))
         sums[2] += m.sum()
         sums[3] += (((pred[..., 6] > 0) == (target[..., 6] > 0)).double() * mask).sum()
-    sums = D.sum_over_ranks(sums)
+    sums, dims = D.sum_over_ranks(sums), D.sum_over_ranks(dims)
     if sums[2] == 0:
         raise ValueError("held-out fine-tuning dataset is empty: no evaluation possible")
     objective.train(was_training)
+    # per dimension: which of the 7 the model learned; l1_ratio is their error sums' ratio (the
+    # gripper's mean-action error, ~1 of a normalised 2, weighs most in it)
+    per_dim = {name: {"l1": float(d[0] * 7 / sums[2]), "l1_mean_action": float(d[1] * 7 / sums[2]),
+                      "l1_ratio": float(d[0] / d[1].clamp_min(1e-12))} for name, d in zip(ACTION_DIMS, dims.T)}
     return {"l1": float(sums[0] / sums[2]), "l1_mean_action": float(sums[1] / sums[2]),
-            "l1_ratio": float(sums[0] / sums[1].clamp_min(1e-12)),
+            "l1_ratio": float(sums[0] / sums[1].clamp_min(1e-12)), "per_dim": per_dim,
             "gripper_accuracy": float(sums[3] * 7 / sums[2]), "entries": int(sums[2]),
             "chunk_positions": 1 if motion else cfg.model.chunk}
 
