@@ -127,10 +127,10 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
         libero_goal: data/labelled/libero_goal
         libero_10: data/labelled/libero_10
     mimicgen:                    # multi-task over the nine MimicGen variants
-      chunk: 4                   # finetune.steps (600): a throw-away 1200-step run on the d88422d data
-                                 # read a held-out L1 ratio of 0.605 against 0.603: a plateau. Per dim
-                                 # (model / mean action): translation 0.91 0.91 1.00, rotation 1.01
-                                 # 0.96 0.82, gripper 0.28 -- the arm's motion is not learned here
+      chunk: 4                   # finetune.steps (600): held-out L1 ratio 0.642 on every held-out
+                                 # frame; 2400 steps 0.597 (~4x the stage's time), the arm dims still
+                                 # 0.93-0.99 and 0.81-0.96 on training frames (scripts/fit_report.py):
+                                 # the arm's motion is not learned here, only the gripper (0.27)
       sources:
         Coffee_D0: data/labelled/Coffee_D0
         Coffee_D1: data/labelled/Coffee_D1
