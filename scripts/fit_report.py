@@ -35,9 +35,9 @@ def fit_report(checkpoint: str | Path, batches: int = 0, batch_size: int | None 
     # every batch of each split unless told otherwise (evaluate stops when a split runs out)
     cfg = FinetuneConfig.from_dict(dict(ck["config"], eval_batches=batches if batches > 0 else 1 << 30))
     objective = FinetuneObjective(model, cfg.objective)
-    if cfg.objective == "clip_rt":
-        objective.clip_rt.load_state_dict({k[len("clip_rt."):]: v for k, v in ck["objective"].items()
-                                           if k.startswith("clip_rt.")})
+    # the objective's own state (CLIP-RT*'s logit scale and bias), restored as the training loop's
+    # resume does: strictly, with the model's weights under their "model." prefix
+    objective.load_state_dict({**{f"model.{k}": v for k, v in ck["model"].items()}, **ck["objective"]})
     norm = ActionNormalizer(ck["action_stats"], ck["normalization"])
     train, heldout = build_datasets(cfg, model.image_size, D.init("cpu"))
     size = batch_size or cfg.batch_size

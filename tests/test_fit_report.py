@@ -21,12 +21,13 @@ from lada.train import FinetuneConfig, finetune  # noqa: E402
 torch.set_num_threads(1)
 
 
-def test_fit_report_reproduces_the_runs_heldout_metrics_and_covers_both_splits(tmp_path, capsys):
+@pytest.mark.parametrize("objective", ["l1", "clip_rt"])
+def test_fit_report_reproduces_the_runs_heldout_metrics_and_covers_both_splits(tmp_path, capsys, objective):
     write_frames(tmp_path / "frames", episodes=8, steps=6)
     src = {"fixture": str(tmp_path / "frames")}
     cfg = FinetuneConfig(model={"chunk": 3}, steps=3, batch_size=4, eval_every=100, eval_batches=100,
                          checkpoint_every=100, heldout_fraction=0.3, sources=src, optim={"warmup_steps": 1},
-                         augment={"enabled": False})
+                         augment={"enabled": False}, objective=objective)
     run = finetune(cfg, tmp_path / "ft")
     report = fit_report(tmp_path / "ft" / "model.pt")
     # the held-out split is evaluated as the run itself did at its end, to the last bit
@@ -34,7 +35,8 @@ def test_fit_report_reproduces_the_runs_heldout_metrics_and_covers_both_splits(t
     assert report["heldout"]["per_dim"] == run["heldout"]["per_dim"]
     # the two splits together hold every valid action entry of the frames, each once
     everything = FinetuneDataset(src, image_size=64, chunk=3, heldout_fraction=0.0)
-    valid = sum(int(it["mask"].sum()) for it in everything) * 7
+    # (CLIP-RT* is scored on each chunk's first action: one entry per frame and dimension)
+    valid = sum(int(it["mask"].sum() if objective == "l1" else it["mask"][0]) for it in everything) * 7
     assert report["train"]["entries"] + report["heldout"]["entries"] == valid
     assert report["train"]["entries"] > report["heldout"]["entries"] > 0
     assert np.isfinite(report["train"]["l1_ratio"])
