@@ -125,14 +125,17 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
                                  # survives the round trip (q01_q99, OpenVLA's, clips the 2 % extremes:
                                  # a replayed Stack_D0 expert then failed 2 of 10)
   benchmarks:
-    libero:                      # multi-task over the four LIBERO suites' tasks above
+    libero:                      # multi-task over the four evaluated LIBERO tasks (Table 1's rows)
       chunk: 8
-      steps: 1500                # ~3 epochs of the 4 tasks' frames at batch 32
-      sources:
+      steps: 3000                # LaDA on these 4 tasks: 1500 steps 16/80 with L1 still falling; 3000
+      sources:                   # steps 51/80 (spatial 12, object 15, goal 14, long 10 of 20), ~11 min
         libero_spatial: data/labelled/libero_spatial
         libero_object: data/labelled/libero_object
         libero_goal: data/labelled/libero_goal
         libero_10: data/labelled/libero_10
+      # libero_goal's tasks share one scene: the generalization study's two held-out instructions
+      # stay out of Table 1's model (1500 steps with them: the goal task 0/20; 3000 without: 14/20)
+      task_ratio: {"push the plate to the front of the stove": 0.0, "put the wine bottle on top of the cabinet": 0.0}
     mimicgen:                    # multi-task over the nine MimicGen variants
       chunk: 4
       steps: 800
