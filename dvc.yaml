@@ -73,7 +73,7 @@ stages:
   pretrain:                                # the LaDA objective and its ablations, CLIP-RT*
     foreach: ${variants}
     do:
-      cmd: lada pretrain --variant ${item}
+      cmd: lada pretrain --variant ${item} --resume-auto     # an interrupted repro continues its checkpoint
       deps:
         - data/labelled
         - lada/train
@@ -91,7 +91,8 @@ stages:
         - primitives
         - pretrain
       outs:
-        - models/pretrain/${item}
+        - models/pretrain/${item}:
+            persist: true                  # kept across an interrupted run: --resume-auto continues it
       metrics:
         - reports/metrics/pretrain@${item}.json:
             cache: false
@@ -103,7 +104,7 @@ stages:
   finetune:                                # MLP action head, L1 on action chunks (CLIP-RT*: its own)
     foreach: ${finetune_runs}              # <variant>-<benchmark>: params finetune_runs
     do:
-      cmd: lada finetune --variant ${item.variant} --benchmark ${item.benchmark}
+      cmd: lada finetune --variant ${item.variant} --benchmark ${item.benchmark} --resume-auto
       deps:
         - models/pretrain/${item.variant}
         - data/labelled
@@ -132,7 +133,8 @@ stages:
         - finetune.freeze
         - finetune.benchmarks.${item.benchmark}
       outs:
-        - models/finetune/${item.variant}-${item.benchmark}
+        - models/finetune/${item.variant}-${item.benchmark}:
+            persist: true                  # as pretrain: an interrupted fine-tune resumes
       metrics:
         - reports/metrics/finetune@${item.variant}-${item.benchmark}.json:
             cache: false
@@ -145,7 +147,7 @@ stages:
     foreach: ${study_variants}             # (one MLflow run each, finetune@<variant>-<benchmark>), so the
     do:                                    # 50-step runs do not each pay a process and MLflow start-up
       cmd: >-
-        lada finetune --variant ${item}
+        lada finetune --variant ${item} --resume-auto
         --benchmark goal_r0,goal_r20,goal_r50,goal_r100,single_Stack,single_StackThree,single_Threading
       deps:
         - models/pretrain/${item}
@@ -181,13 +183,20 @@ stages:
         - finetune.benchmarks.single_StackThree
         - finetune.benchmarks.single_Threading
       outs:
-        - models/finetune/${item}-goal_r0
-        - models/finetune/${item}-goal_r20
-        - models/finetune/${item}-goal_r50
-        - models/finetune/${item}-goal_r100
-        - models/finetune/${item}-single_Stack
-        - models/finetune/${item}-single_StackThree
-        - models/finetune/${item}-single_Threading
+        - models/finetune/${item}-goal_r0:
+            persist: true
+        - models/finetune/${item}-goal_r20:
+            persist: true
+        - models/finetune/${item}-goal_r50:
+            persist: true
+        - models/finetune/${item}-goal_r100:
+            persist: true
+        - models/finetune/${item}-single_Stack:
+            persist: true
+        - models/finetune/${item}-single_StackThree:
+            persist: true
+        - models/finetune/${item}-single_Threading:
+            persist: true
       metrics:
         - reports/metrics/finetune@${item}-goal_r0.json:
             cache: false

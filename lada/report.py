@@ -29,22 +29,10 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from lada import reported as R
+from lada.stats import wilson_interval  # noqa: F401  (re-exported: lada.report.wilson_interval)
 
 DASH = "—"
 DEFAULT_VARIANTS = ("lada", "no_scl", "no_aw", "clip_rt")
-
-
-def wilson_interval(k: np.ndarray | int, n: np.ndarray | int, z: float = 1.96) -> tuple[np.ndarray, np.ndarray]:
-    """Wilson score interval for k successes of n, vectorised over arrays of equal shape; n=0 -> (0, 1)."""
-    k, n = np.asarray(k, float), np.asarray(n, float)
-    safe = np.maximum(n, 1)
-    p = k / safe
-    den = 1 + z * z / safe
-    centre = (p + z * z / (2 * safe)) / den
-    half = z * np.sqrt(p * (1 - p) / safe + z * z / (4 * safe * safe)) / den
-    # clip: rounding leaves -1e-17 at k=0 and 1+1e-16 at k=n
-    return (np.where(n > 0, np.clip(centre - half, 0.0, 1.0), 0.0),
-            np.where(n > 0, np.clip(centre + half, 0.0, 1.0), 1.0))
 
 
 @dataclass(frozen=True)

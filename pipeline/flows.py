@@ -17,6 +17,7 @@ One flow run = one MLflow parent run; the stage processes inherit its id (``LADA
 
 from __future__ import annotations
 
+import collections
 import json
 import os
 import re
@@ -25,7 +26,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from prefect import flow, get_run_logger, task
 from prefect.futures import wait
@@ -79,18 +80,35 @@ def _run_cmd(name: str, cmds: list[str], cwd: str, env: dict[str, str], clear: l
                 shutil.rmtree(p)
             elif p.exists() or p.is_symlink():
                 p.unlink()
-    full_env = {**tool_env(), **env}
+    logger = get_run_logger()
+    # unbuffered children: their lines reach the Prefect UI as they are printed
+    full_env = {**tool_env(), "PYTHONUNBUFFERED": "1", **env}
     logs = []
     for cmd in cmds:
         args = shlex.split(cmd)
         if args:
             args[0] = shutil.which(args[0], path=full_env.get("PATH")) or args[0]
-        proc = subprocess.run(args, cwd=cwd, env=full_env, capture_output=True, text=True)
-        logs.append(proc.stdout + proc.stderr)
-        if proc.returncode != 0:
-            raise RuntimeError(f"stage {name}: `{cmd}` exited {proc.returncode} (attempt {task_run.run_count}):\n"
-                               f"{tail(proc.stdout)}\n{tail(proc.stderr)}")
+        code, out = stream_command(args, cwd, full_env, lambda line: logger.info("%s | %s", name, line))
+        logs.append(out)
+        if code != 0:
+            raise RuntimeError(f"stage {name}: `{cmd}` exited {code} (attempt {task_run.run_count}):\n{tail(out)}")
     return tail("".join(logs), 2000)
+
+
+def stream_command(args: list[str], cwd: str, env: dict[str, str], on_line: Callable[[str], None],
+                   keep: int = 400) -> tuple[int, str]:
+    """Run ``args`` (no shell) and hand every line it prints (stdout and stderr merged, in order)
+    to ``on_line`` as it arrives, not when the process ends; returns (exit code, its last ``keep`` lines)."""
+    last: collections.deque[str] = collections.deque(maxlen=keep)
+    with subprocess.Popen(args, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                          text=True, bufsize=1, errors="replace") as proc:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            line = line.rstrip("\n")
+            last.append(line)
+            on_line(line)
+        code = proc.wait()
+    return code, "\n".join(last) + ("\n" if last else "")
 
 
 @task(name="stage", task_run_name="{name}")

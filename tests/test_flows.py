@@ -328,3 +328,24 @@ def test_stage_commands_run_without_a_shell_and_names_are_checked(tmp_path):
     with pytest.raises(ValueError, match="unknown benchmark"):
         check_names(["lada"], ["other"], {"finetune": {"benchmarks": {"libero": {}}}})
     check_names(["lada", "clip_rt"], ["libero", "mimicgen"], {})
+
+
+def test_stage_output_reaches_the_log_while_the_stage_runs(tmp_path):
+    """The child waits for a file that only the line handler creates on its first line: if lines were
+    handed over after the process ended (subprocess.run), it would time out and exit 3."""
+    from pipeline.flows import stream_command
+    flag = tmp_path / "seen"
+    child = ("import pathlib,sys,time; print('first', flush=True); p=pathlib.Path(sys.argv[1]); t=time.time()\n"
+             "while not p.exists():\n    time.sleep(0.05)\n    if time.time()-t > 20: sys.exit(3)\n"
+             "print('second'); print('oops', file=sys.stderr); sys.exit(4)")
+    seen = []
+
+    def on_line(line):
+        seen.append(line)
+        if line == "first":
+            flag.write_text("x")
+
+    code, out = stream_command([sys.executable, "-c", child, str(flag)], str(tmp_path),
+                               dict(os.environ, PYTHONUNBUFFERED="1"), on_line)   # as _run_cmd sets it
+    assert code == 4                                       # its own exit code: it did not time out
+    assert seen == ["first", "second", "oops"] and out == "first\nsecond\noops\n"

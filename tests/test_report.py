@@ -333,3 +333,19 @@ def test_curves_figure_shows_the_curves_that_matter_in_a_grid(tmp_path):
     with Image.open(Rp.plot_curves({"pretrain@lada": c}, tmp_path / "c.png", stage="pretrain")) as im:
         w, h = im.size
     assert h > 0.4 * w                                  # rows of 4 panels, not one strip of 10
+
+
+def test_one_wilson_for_the_evaluator_and_the_tables():
+    """The evaluator's summaries and the report's tables use the same function (lada.stats); scalars
+    in, floats out; arrays in, arrays out; counts that cannot be raise."""
+    import lada.report
+    import lada.sim.rollout
+    from lada.stats import wilson_interval
+    assert lada.report.wilson_interval is wilson_interval is lada.sim.rollout.wilson_interval
+    lo, hi = wilson_interval(5, 10)
+    assert isinstance(lo, float) and (round(lo, 4), round(hi, 4)) == (0.2366, 0.7634)
+    los, his = wilson_interval(np.array([5, 0]), np.array([10, 0]))
+    assert los.shape == (2,) and (los[1], his[1]) == (0.0, 1.0)
+    for k, n in ((3, 2), (-1, 4), (np.array([1, 5]), np.array([2, 4]))):
+        with pytest.raises(ValueError, match="0 <= k <= n"):
+            wilson_interval(k, n)

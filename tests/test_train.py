@@ -425,3 +425,89 @@ def test_soft_contrastive_paths_learn_where_the_primitives_are_visible(tmp_path)
     t = m["train"]
     assert t["excess_uniform"] == pytest.approx(math.log(16) - t["H_S"])
     assert t["L_a_excess"] == pytest.approx(t["L_a"] - t["H_S"])
+
+
+def test_resume_auto_continues_only_an_unfinished_run_of_the_same_inputs(tmp_path, capsys):
+    """dvc.yaml's training stages run with --resume-auto over persisted outputs: an interrupted run
+    continues (same weights as uninterrupted), anything else starts over and says why."""
+    import shutil
+
+    from lada.train import checkpoint as C
+    cfg = FinetuneConfig(model={"chunk": 4}, steps=4, keep_periodic=True, **dict(TINY, checkpoint_every=2))
+    data = dict(train_data=FinetuneItems(16, chunk=4), heldout_data=FinetuneItems(8, chunk=4, seed=1))
+    inputs = {"lada_sources": "x", "data/a": "1"}
+    finetune(cfg, tmp_path / "plain", inputs=inputs, **data)
+    plain = C.load(tmp_path / "plain" / "model.pt")
+    assert plain["inputs"] == inputs                                     # the model names what it was trained from
+
+    def interrupted(name):                        # a run killed after step 2's checkpoint
+        d = tmp_path / name / "checkpoints"
+        d.mkdir(parents=True)
+        shutil.copy(tmp_path / "plain" / "checkpoints" / "step_0000002.pt", d / "last.pt")
+        return tmp_path / name
+
+    def weights_equal(a, b):
+        return all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+
+    capsys.readouterr()
+    rows = []
+    finetune(cfg, interrupted("same"), resume="auto", inputs=inputs, log_fn=lambda m, s: rows.append(s), **data)
+    assert "resuming at step 2 of 4" in capsys.readouterr().out
+    assert weights_equal(C.load(tmp_path / "same" / "model.pt"), plain)
+    assert rows[:2] == [1, 2] and rows[2:] == [3, 4, 4]                # steps 1-2 replayed from the checkpoint
+
+    changed = dict(inputs, **{"data/a": "2"})
+    finetune(cfg, interrupted("data"), resume="auto", inputs=changed, **data)
+    assert "starting over, not resuming: its inputs changed since (data/a)" in capsys.readouterr().out
+
+    other = FinetuneConfig(model={"chunk": 4}, steps=4, keep_periodic=True,
+                           **dict(TINY, checkpoint_every=2, optim={"warmup_steps": 1, "lr": 1e-2}))
+    finetune(other, interrupted("config"), resume="auto", inputs=inputs, **data)
+    assert "differing keys: optim.lr" in capsys.readouterr().out
+
+    finetune(cfg, tmp_path / "plain", resume="auto", inputs=inputs, **data)   # dvc repro -f of a finished run
+    assert "starting over, not resuming: it is a finished run (step 4 of 4)" in capsys.readouterr().out
+
+    torn = interrupted("torn")
+    (torn / "checkpoints" / "last.pt").write_bytes(b"\x80\x02 torn")
+    finetune(cfg, torn, resume="auto", inputs=inputs, **data)
+    assert "starting over, not resuming: unreadable" in capsys.readouterr().out
+    assert weights_equal(C.load(torn / "model.pt"), plain)             # from step 0: the same run again
+
+    with pytest.raises(ValueError, match="resume must be"):
+        finetune(cfg, tmp_path / "bad", resume="yes", inputs=inputs, **data)
+
+
+def test_inputs_fingerprint_follows_the_bytes_of_data_and_initial_weights(tmp_path):
+    from lada.train import checkpoint as C
+    src = tmp_path / "frames"
+    src.mkdir()
+    (src / "part-0.parquet").write_bytes(b"abc")
+    init = tmp_path / "init.pt"
+    init.write_bytes(b"weights")
+    a = C.inputs_fingerprint({"d": src}, init)
+    assert set(a) == {"lada_sources", "data/d", "pretrained"}
+    assert C.inputs_fingerprint({"d": src}, init) == a
+    (src / "part-0.parquet").write_bytes(b"abd")
+    assert C.inputs_fingerprint({"d": src}, init)["data/d"] != a["data/d"]
+    init.write_bytes(b"weight2")
+    assert C.inputs_fingerprint({"d": src}, init)["pretrained"] != a["pretrained"]
+    with pytest.raises(FileNotFoundError, match="data source 'e'"):
+        C.inputs_fingerprint({"e": tmp_path / "missing"})
+
+
+def test_training_stages_resume_an_interrupted_dvc_repro():
+    """DVC deletes a stage's outputs before running it unless they persist: every training stage
+    keeps its run folder and continues it with --resume-auto (tested above), in dvc repro and in the
+    Prefect flow alike (pipeline.flows clears only non-persistent outs)."""
+    import yaml
+
+    from pipeline.dvcfile import load_stages
+    root = Path(__file__).resolve().parents[1]
+    stages = load_stages(root / "dvc.yaml", yaml.safe_load((root / "params.yaml").read_text()))
+    training = {n: s for n, s in stages.items() if s.cmds[0].startswith(("lada pretrain", "lada finetune"))}
+    assert len([n for n in training if n.startswith("pretrain@")]) == 4 and len(training) >= 4 + 7 + 2
+    for name, st in training.items():
+        assert "--resume-auto" in st.cmds[0].split(), name
+        runs = [o for o in st.outs if o.path.startswith("models/")]
+        assert runs and all(o.persist for o in runs), name

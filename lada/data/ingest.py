@@ -16,7 +16,7 @@ import os
 import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import pyarrow as pa
@@ -194,8 +194,10 @@ def _instructions(v: Any, T: int, key: str) -> list[str]:
 
 
 def ingest(source: str | os.PathLike, entry: OxeEntry, out_dir: str | os.PathLike,
-           dataset: str | None = None, cfg: IngestConfig | None = None) -> dict:
+           dataset: str | None = None, cfg: IngestConfig | None = None,
+           progress: Callable[[int], None] | None = None) -> dict:
     """Ingest one TFDS version directory; returns the manifest dict (also written to disk).
+    ``progress(frames)`` is called after each episode read (written or quarantined).
 
     Fails at once (DatasetLayoutError / EntryError) when the directory is not TFDS-shaped or its
     features.json lacks a key the entry needs; bad records are quarantined and the run goes on.
@@ -244,6 +246,8 @@ def ingest(source: str | os.PathLike, entry: OxeEntry, out_dir: str | os.PathLik
                 table, action = episode_table(ep, entry, name, episode_id, cfg)
             except EntryError as e:
                 reject(ep.file, ep.record_index, e.key, e.reason, ep.num_steps)
+                if progress is not None:
+                    progress(0)
                 continue
             stats.update(action)
             per_file[fname]["episodes_in"] += 1
@@ -254,6 +258,8 @@ def ingest(source: str | os.PathLike, entry: OxeEntry, out_dir: str | os.PathLik
             totals["frames_written"] += table.num_rows
             pending.append(table)
             pending_rows += table.num_rows
+            if progress is not None:
+                progress(table.num_rows)
             if pending_rows >= cfg.rows_per_group:
                 writer.write(pa.concat_tables(pending))
                 pending, pending_rows = [], 0

@@ -31,6 +31,7 @@ import numpy as np
 
 from lada.hashing import file_sha256
 from lada.sim.base import EvalProtocol, Policy, TaskSpec
+from lada.stats import wilson_interval  # noqa: F401  (re-exported: lada.sim.rollout.wilson_interval)
 
 RECORD_COLUMNS = ["suite", "task_id", "task", "init_index", "seed", "success", "steps", "seconds",
                   "failure_reason", "config"]
@@ -68,19 +69,6 @@ def episode_config(policy_id: str, task: TaskSpec, proto: EvalProtocol) -> str:
     blob = json.dumps({"policy": policy_id, "task": [task.suite, task.task_id, task.name, task.instruction, extra],
                        "protocol": asdict(proto)}, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
-
-
-def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson score interval for k successes in n trials; (0, 1) when n == 0."""
-    if n < 0 or not 0 <= k <= n:
-        raise ValueError(f"wilson_interval needs 0 <= k <= n, got k={k}, n={n}")
-    if n == 0:
-        return 0.0, 1.0
-    p = k / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 class ConstantPolicy:

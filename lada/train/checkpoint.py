@@ -15,10 +15,13 @@ A checkpoint is one dict of tensors and plain types:
     rng           torch / numpy / python generator states
     sampler       the data cursor (see lada.train.data)
     extra         anything else the loop must restore (adaptive-weight history)
+    history       every row the run logged, [{"step", "metrics"}] (a resumed curve replays them)
+    inputs        :func:`inputs_fingerprint`: what the weights depend on besides the config
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import random
 import subprocess
@@ -28,6 +31,7 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
+from lada.hashing import file_sha256
 from lada.train.config import diff_keys
 
 FORMAT = "lada-checkpoint/1"
@@ -120,6 +124,47 @@ def check_config(ck: Mapping[str, Any], requested: Mapping[str, Any], path: str 
     keys = diff_keys(ck["config"], requested, ignore=RESUME_IGNORED)
     if keys:
         raise ValueError(f"checkpoint {path} was written with a different config; differing keys: {', '.join(keys)}")
+
+
+def inputs_fingerprint(sources: Mapping[str, str | os.PathLike[str]] | None = None,
+                       pretrained: str | os.PathLike[str] | None = None) -> dict[str, str]:
+    """What a run's weights depend on besides its config: the ``lada`` package's sources, the bytes
+    of every file under each data source, and the checkpoint it starts from. ``resume="auto"``
+    continues a checkpoint only when this is unchanged, so a run whose data or code changed under a
+    persisted output folder (``dvc.yaml`` ``persist: true``) starts over instead of mixing the two."""
+    import lada
+    root = Path(lada.__file__).resolve().parent
+    code = hashlib.sha256()
+    for f in sorted(root.rglob("*.py")):
+        code.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+    out = {"lada_sources": code.hexdigest()[:16]}
+    for name, folder in sorted((sources or {}).items()):
+        d = Path(folder)
+        if not d.is_dir():
+            raise FileNotFoundError(f"data source {name!r}: no folder {d}")
+        h = hashlib.sha256()
+        for f in sorted(x for x in d.rglob("*") if x.is_file()):
+            h.update(f.relative_to(d).as_posix().encode() + b"\0" + file_sha256(f).encode() + b"\0")
+        out[f"data/{name}"] = h.hexdigest()[:16]
+    if pretrained:
+        out["pretrained"] = file_sha256(pretrained)[:16]
+    return out
+
+
+def why_not_resume(ck: Mapping[str, Any], requested: Mapping[str, Any], inputs: Mapping[str, str],
+                   kind: str) -> str | None:
+    """``None`` when ``ck`` can be continued by a run of ``kind`` with this config and these inputs,
+    else the reason in words (for ``resume="auto"``, which then starts over)."""
+    if ck.get("kind") != kind:
+        return f"it is a {ck.get('kind')} checkpoint, this is a {kind} run"
+    keys = diff_keys(ck["config"], requested, ignore=RESUME_IGNORED)
+    if keys:
+        return f"it was written with a different config (differing keys: {', '.join(keys)})"
+    have = dict(ck.get("inputs") or {})
+    changed = sorted(k for k in set(have) | set(inputs) if have.get(k) != inputs.get(k))
+    if changed:
+        return f"its inputs changed since ({', '.join(changed)})"
+    return None
 
 
 def last_path(out_dir: str | Path) -> Path:

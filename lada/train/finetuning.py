@@ -135,12 +135,14 @@ def evaluate(objective: FinetuneObjective, data: Any, cfg: FinetuneConfig, norm:
             "chunk_positions": 1 if motion else cfg.model.chunk}
 
 
-def finetune(cfg: FinetuneConfig, out_dir: str | Path, log_fn: LogFn | None = None, resume: bool = False,
+def finetune(cfg: FinetuneConfig, out_dir: str | Path, log_fn: LogFn | None = None, resume: bool | str = False,
              train_data: Any = None, heldout_data: Any = None, action_stats: Mapping[str, Any] | None = None,
-             device: str | None = None) -> dict[str, Any]:
+             device: str | None = None, inputs: Mapping[str, str] | None = None) -> dict[str, Any]:
     """Run (or resume) fine-tuning; returns ``{"heldout": {"l1", "l1_mean_action", ...}, "train", ...}``.
     ``action_stats``: normalisation statistics (default: the sources' stats.json, or computed from
-    ``train_data``)."""
+    ``train_data``). ``resume``: False, True or "auto" (lada.train.loop._resumable); ``inputs``: the
+    fingerprint "auto" checks (default: lada.train.checkpoint.inputs_fingerprint of the sources and
+    the pretrained checkpoint)."""
     from lada.model import LadaModel
     info = D.init(device)
     seed_everything(cfg.seed, cfg.deterministic)
@@ -188,5 +190,6 @@ def finetune(cfg: FinetuneConfig, out_dir: str | Path, log_fn: LogFn | None = No
                                    "variant": pre.get("variant")} if pre is not None else None}
     job = Job(kind="finetune", cfg=cfg, module=objective, stream=stream, forward=forward, weigh=weigh,
               evaluate=lambda m: evaluate(m, heldout_data, cfg, norm, local), payload=payload,
-              augment=lambda x, g, rows: augment(x, cfg.augment, g, rows))
+              augment=lambda x, g, rows: augment(x, cfg.augment, g, rows),
+              inputs=dict(inputs) if inputs is not None else C.inputs_fingerprint(cfg.sources, cfg.pretrained))
     return run(job, out_dir, info, log_fn, resume)

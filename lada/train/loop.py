@@ -8,7 +8,10 @@ non-finite run never corrupts its weights or checkpoints.
 
 Determinism: augmentation draws from a generator seeded by (seed, step, rank) and the data cursor,
 optimizer, scheduler and RNG states are checkpointed, so a resumed run computes the same steps as
-an uninterrupted one.
+an uninterrupted one. Every row given to ``log_fn`` is also kept in the checkpoint (``history``),
+and a resumed run first replays the rows up to its checkpoint's step, so its curve (CSV, MLflow)
+equals the uninterrupted run's: the rows a killed run logged after its last checkpoint are
+recomputed, not duplicated.
 """
 
 from __future__ import annotations
@@ -132,6 +135,7 @@ class Job:
     payload: dict[str, Any]                          # static checkpoint content (spec, stats, ...)
     augment: Callable[[torch.Tensor, torch.Generator, tuple[int, int]], torch.Tensor]   # (images, gen, rows)
     extra: Any = None                                # state_dict()/load_state_dict() (loss weighting)
+    inputs: Mapping[str, str] | None = None          # C.inputs_fingerprint(): checked by resume="auto"
 
 
 def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, float]:
@@ -149,18 +153,49 @@ def _own_state(module: nn.Module) -> dict[str, torch.Tensor]:
     return {k: v for k, v in module.state_dict().items() if not k.startswith("model.")}
 
 
+def _resumable(job: Job, last: Path, resume: bool | str) -> dict[str, Any] | None:
+    """The checkpoint to continue, or None to start from step 0.
+
+    ``resume=True`` continues ``last`` and refuses (ValueError) one of another kind or config;
+    ``"auto"`` (what ``dvc.yaml``'s training stages use) continues it only if it is an unfinished run
+    of the same kind, config and inputs (code, data bytes, initial weights) and otherwise starts
+    over, saying why: an interrupted ``dvc repro`` resumes, a changed stage or ``dvc repro -f``
+    trains afresh."""
+    if resume not in (False, True, "auto"):
+        raise ValueError(f"resume must be False, True or 'auto', got {resume!r}")
+    if not resume or not last.is_file():
+        return None
+    if resume is True:
+        ck = C.load(last)
+        C.check_config(ck, job.cfg.to_dict(), last, job.kind)
+        return ck
+    try:
+        ck = C.load(last)
+    except Exception as e:                               # a torn or foreign file: nothing to continue
+        print(f"{last}: starting over, not resuming: unreadable ({type(e).__name__}: {e})", flush=True)
+        return None
+    why = C.why_not_resume(ck, job.cfg.to_dict(), job.inputs or {}, job.kind)
+    if why is None and int(ck["step"]) >= job.cfg.steps:
+        why = f"it is a finished run (step {int(ck['step'])} of {job.cfg.steps})"
+    if why is not None:
+        print(f"{last}: starting over, not resuming: {why}", flush=True)
+        return None
+    print(f"{last}: resuming at step {int(ck['step'])} of {job.cfg.steps}", flush=True)
+    return ck
+
+
 def run(job: Job, out_dir: str | Path, info: D.DistInfo, log_fn: LogFn | None = None,
-        resume: bool = False) -> dict[str, Any]:
+        resume: bool | str = False) -> dict[str, Any]:
     cfg, module = job.cfg, job.module
     configure_threads(int(getattr(cfg, "threads", 0)))
     out_dir = Path(out_dir)
     opt, sched = build_optimizer(module, cfg.optim, cfg.steps)
     start = 0
     logged: dict[str, float]
+    history: list[dict[str, Any]] = []                 # [{"step": n, "metrics": {...}}], what log_fn got
     last = C.last_path(out_dir)
-    if resume and last.is_file():
-        ck = C.load(last)
-        C.check_config(ck, cfg.to_dict(), last, job.kind)
+    ck = _resumable(job, last, resume)
+    if ck is not None:
         module.load_state_dict({**{f"model.{k}": v for k, v in ck["model"].items()}, **ck["objective"]})
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
@@ -170,6 +205,10 @@ def run(job: Job, out_dir: str | Path, info: D.DistInfo, log_fn: LogFn | None = 
         C.set_rng_state(ck["rng"])
         start = int(ck["step"])
         logged = dict(ck.get("last_logged") or {})
+        history = [h for h in ck.get("history") or [] if int(h["step"]) <= start]
+        if info.is_main and log_fn is not None:
+            for h in history:
+                log_fn(dict(h["metrics"]), int(h["step"]))
     else:
         logged = {}
     wrapped: nn.Module = module
@@ -184,13 +223,20 @@ def run(job: Job, out_dir: str | Path, info: D.DistInfo, log_fn: LogFn | None = 
     speeds: list[float] = []
     heldout: dict[str, Any] | None = None
 
+    def emit(metrics: dict[str, float], step: int) -> None:
+        # plain floats: the checkpoint stays loadable with torch.load(weights_only=True)
+        history.append({"step": step, "metrics": {k: float(v) for k, v in metrics.items()}})
+        if info.is_main and log_fn is not None:
+            log_fn(dict(metrics), step)
+
     def save(step: int) -> None:
         if not info.is_main:
             return
         payload = dict(job.payload, kind=job.kind, config=cfg.to_dict(), code_version=C.code_version(),
                        step=step, model=module.model.state_dict(), objective=_own_state(module),
                        optimizer=opt.state_dict(), scheduler=sched.state_dict(), rng=C.rng_state(),
-                       sampler=job.stream.state_dict(), last_logged=dict(logged),
+                       sampler=job.stream.state_dict(), last_logged=dict(logged), history=list(history),
+                       inputs=dict(job.inputs or {}),
                        extra=job.extra.state_dict() if job.extra is not None else None)
         C.save(last, payload)
         if cfg.keep_periodic:
@@ -221,19 +267,18 @@ def run(job: Job, out_dir: str | Path, info: D.DistInfo, log_fn: LogFn | None = 
         speeds.append(cfg.batch_size / dt)
         logged = {**values, **extra_logs, "loss": float(D.mean_over_ranks(total.detach().float())),
                   "lr": lr, "grad_norm": grad_norm, "samples_per_s": cfg.batch_size / dt}
-        if info.is_main and log_fn is not None:
-            log_fn(dict(logged), n)
+        emit(logged, n)
         if n % cfg.eval_every == 0 or n == cfg.steps:
             heldout = job.evaluate(module)
-            if info.is_main and log_fn is not None:
-                log_fn(_flatten(heldout, "heldout."), n)
+            emit(_flatten(heldout, "heldout."), n)
         if n % cfg.checkpoint_every == 0 or n == cfg.steps:
             save(n)
     if heldout is None:                                       # resumed a finished run
         heldout = job.evaluate(module)
     if info.is_main:
         final = dict(job.payload, kind=job.kind, config=cfg.to_dict(), code_version=C.code_version(),
-                     step=cfg.steps, model=module.model.state_dict(), objective=_own_state(module))
+                     step=cfg.steps, model=module.model.state_dict(), objective=_own_state(module),
+                     inputs=dict(job.inputs or {}))
         C.save(out_dir / "model.pt", final)
     D.barrier()
     return {"heldout": heldout, "train": logged, "steps": cfg.steps,

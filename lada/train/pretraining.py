@@ -22,13 +22,14 @@ from __future__ import annotations
 
 import functools
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 import torch
 import torch.nn as nn
 
 from lada.losses import at_least_fp32, excess_summary, soft_info_nce_rows, target_entropy_rows
+from lada.train import checkpoint as C
 from lada.train import distributed as D
 from lada.train.augment import augment, center_crop
 from lada.train.config import PretrainConfig
@@ -150,11 +151,13 @@ def _clip_rt_sums(objective: PretrainObjective, A: torch.Tensor, class_text: tor
     return [loss, 0.0, base * len(A)]
 
 
-def pretrain(cfg: PretrainConfig, out_dir: str | Path, log_fn: LogFn | None = None, resume: bool = False,
-             train_data: Any = None, heldout_data: Any = None, device: str | None = None) -> dict[str, Any]:
+def pretrain(cfg: PretrainConfig, out_dir: str | Path, log_fn: LogFn | None = None, resume: bool | str = False,
+             train_data: Any = None, heldout_data: Any = None, device: str | None = None,
+             inputs: Mapping[str, str] | None = None) -> dict[str, Any]:
     """Run (or resume) pretraining; checkpoints under ``<out_dir>/checkpoints/``, the final weights
     in ``<out_dir>/model.pt``. Returns ``{"heldout": {...}, "train": {...}, "steps", "samples_per_s"}``.
-    ``train_data``/``heldout_data``: datasets of pretraining items (default: built from cfg.sources)."""
+    ``train_data``/``heldout_data``: datasets of pretraining items (default: built from cfg.sources).
+    ``resume`` and ``inputs``: as :func:`lada.train.finetuning.finetune`."""
     from lada.model import LadaModel
     info = D.init(device)
     seed_everything(cfg.seed, cfg.deterministic)
@@ -187,5 +190,6 @@ def pretrain(cfg: PretrainConfig, out_dir: str | Path, log_fn: LogFn | None = No
     job = Job(kind="pretrain", cfg=cfg, module=objective, stream=stream, forward=forward, weigh=weigh,
               evaluate=lambda m: evaluate(m, heldout_data, cfg, local),
               payload={"primitive_spec": spec.to_dict(), "action_stats": None, "variant": cfg.variant},
-              augment=lambda x, g, rows: augment(x, cfg.augment, g, rows), extra=weighting)
+              augment=lambda x, g, rows: augment(x, cfg.augment, g, rows), extra=weighting,
+              inputs=dict(inputs) if inputs is not None else C.inputs_fingerprint(cfg.sources))
     return run(job, out_dir, info, log_fn, resume)

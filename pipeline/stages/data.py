@@ -45,8 +45,10 @@ def ingest(
         spec = load_entry(entry) if entry is not None else get_entry(dataset)
         if entry is not None and spec.name != dataset:
             spec = type(spec).from_dict(dataset, {**spec.__dict__, "name": dataset})
-        with tracking.stage_run("ingest", name or dataset, {"ingest": params, "entry": spec.name}) as tr:
-            manifest = run(source, spec, out, dataset=name, cfg=cfg)
+        from pipeline.progress import Reporter
+        with tracking.stage_run("ingest", name or dataset, {"ingest": params, "entry": spec.name}) as tr, \
+                Reporter(f"ingest {name or dataset}", unit="episodes") as bar:
+            manifest = run(source, spec, out, dataset=name, cfg=cfg, progress=lambda frames: bar.advance())
             tr.log_metrics({k: manifest[k] for k in ("episodes_in", "episodes_written",
                                                       "episodes_quarantined", "frames_written")})
     except (RldsError, KeyError, ValueError, FileNotFoundError) as e:
@@ -82,13 +84,16 @@ def label(
         for f in frames:                  # every input checked before any output is written
             check_frames(f)
         spec = PrimitiveSpec.from_params(_params_section("primitives"))
-        with tracking.stage_run("label", None, {"primitives": spec.to_dict()}) as tr:
+        from pipeline.progress import Reporter
+        with tracking.stage_run("label", None, {"primitives": spec.to_dict()}) as tr, \
+                Reporter("label", total=len(frames), unit="datasets", every_s=0) as bar:
             for f in frames:
                 manifest = label_frames(f, out / f.name, spec, figure=not no_figure)
                 tr.log_metrics({f"{f.name}.rows": manifest["rows"]})
                 for png in sorted((out / f.name).glob("*.png")):
                     tr.log_artifact(png, f"figures/{f.name}")
                 typer.echo(f"labelled {manifest['rows']} frames in {len(manifest['parts'])} parts -> {out / f.name}")
+                bar.advance()
     except (ValueError, FileNotFoundError) as e:
         typer.echo(f"label failed: {e}", err=True)
         raise typer.Exit(code=2) from e

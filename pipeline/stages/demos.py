@@ -84,10 +84,15 @@ def demos(
                        wrist=wrist, image_encoding=image_encoding, **render_options(p))
     from pipeline import tracking
 
-    with tracking.stage_run("demos", suite, {"demos": {**cfg.__dict__, "tasks": tasks}}) as run, bar:
-        jobs = {"record": bar.add_task(f"{suite} record", total=None),
-                "render": bar.add_task(f"{suite} render", total=None)}
-        stats = D.generate(suite, out, cfg, task_ids, progress=lambda stage, r: bar.advance(jobs[stage]))
+    from lada.sim.base import get_suite
+    from pipeline.progress import Reporter
+
+    n_tasks = len([t for t in get_suite(suite) if task_ids is None or t.task_id in task_ids])
+    reporters = {"record": Reporter(f"demos {suite} record", total=per_task * n_tasks, unit="episodes"),
+                 "render": Reporter(f"demos {suite} render", unit="episodes")}   # as many as recorded
+    with tracking.stage_run("demos", suite, {"demos": {**cfg.__dict__, "tasks": tasks}}) as run, \
+            reporters["record"], reporters["render"]:
+        stats = D.generate(suite, out, cfg, task_ids, progress=lambda stage, r: reporters[stage].advance())
         summary = {k: stats[k] for k in ("suite", "episodes", "failed", "steps", "dataset_dir")}
         run.log_metrics_json(metrics or Path("reports/metrics") / f"demos@{suite}.json", summary)
     console.print(json.dumps(summary))

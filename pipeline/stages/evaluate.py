@@ -134,10 +134,15 @@ def run_evaluations(plans: dict[str, tuple[Path, list[Any], Path]], section: dic
                    else functools.partial(load_policy, str(checkpoint)))
         requests.append(EvalRequest(name, factory, tasks,
                                     out / "episodes.parquet", inits, out / "videos" if n_videos > 0 else None))
+    from pipeline.progress import Reporter
+
     done = [0]
+    total = sum(len(inits) if inits else t.num_inits for _, tasks, _ in plans.values() for t in tasks)
+    reporter = Reporter(f"eval {', '.join(plans)}", total=total, unit="episodes")
 
     def progress(name: str, rec: dict[str, Any]) -> None:
         done[0] += 1
+        reporter.advance()
         run.log_fn({"episodes_done": done[0], "success": float(rec["success"])}, done[0])
 
     # One frame size per benchmark, the one its demonstrations were rendered at (params render.image_size)
@@ -147,9 +152,10 @@ def run_evaluations(plans: dict[str, tuple[Path, list[Any], Path]], section: dic
     if len(sizes) > 1:
         raise ValueError(f"one evaluation mixes benchmarks with different render.image_size: {sorted(map(str, sizes))}")
     size = {"image_size": sizes.pop()} if sizes and None not in sizes else {}
-    summaries = evaluate_all(requests, protocol={**render_options(params), **size, **(section.get("protocol") or {})} or None,
-                             workers=workers, videos_per_task=n_videos, progress=progress,
-                             envs_per_worker=int(section.get("envs_per_worker") or 1))
+    with reporter:                 # counts this run's episodes (a resumed run's earlier ones are not redone)
+        summaries = evaluate_all(requests, protocol={**render_options(params), **size, **(section.get("protocol") or {})} or None,
+                                 workers=workers, videos_per_task=n_videos, progress=progress,
+                                 envs_per_worker=int(section.get("envs_per_worker") or 1))
     for req in requests:
         if req.video_dir is not None and Path(req.video_dir).exists():
             run.log_artifact(req.video_dir, "videos" if len(requests) == 1 else f"videos/{req.name}")

@@ -52,14 +52,22 @@ def _seed(p: dict[str, Any]) -> dict[str, Any]:
     return {"seed": p["seed"]} if p.get("seed") is not None else {}
 
 
-def _printer(every: int, track: Any = None):
-    """Print every N steps (and every held-out evaluation); send every step to MLflow."""
+def _printer(every: int, track: Any = None, total: int | None = None, label: str = "train"):
+    """Print every N steps (and every held-out evaluation), with steps done of ``total``, the rate
+    and the time left; send every step to MLflow."""
+    from pipeline.progress import Reporter
+    pace = Reporter(label, total=total, unit="steps", every_s=float("inf")).__enter__()   # a clock, prints nothing
+    seen = [0]
+
     def log(metrics: dict[str, float], step: int) -> None:
         if track is not None:
             track(metrics, step)
+        if step > seen[0]:                       # training rows only (a held-out row repeats its step)
+            pace.advance(step - seen[0])
+            seen[0] = step
         if step % every == 0 or any(k.startswith("heldout.") for k in metrics):
             shown = {k: round(v, 4) for k, v in metrics.items()}
-            typer.echo(f"step {step}: {shown}")
+            typer.echo(f"{pace.line()}\n  step {step}: {shown}")
     return log
 
 
@@ -97,6 +105,17 @@ def _main_rank() -> bool:
     return int(os.environ.get("RANK", "0")) == 0
 
 
+RESUME_AUTO_HELP = ("continue <out>/checkpoints/last.pt only if it is an unfinished run of the same config, "
+                    "code and data, else start over (what dvc.yaml's training stages run)")
+
+
+def _resume_mode(resume: bool, resume_auto: bool) -> bool | str:
+    resume_auto = resume_auto is True          # called as a function, an unset option is its OptionInfo
+    if resume and resume_auto:
+        raise typer.BadParameter("give --resume (always continue) or --resume-auto (continue if unchanged), not both")
+    return "auto" if resume_auto else resume
+
+
 def pretrain(
     variant: str = typer.Option("lada", help="lada | no_scl | no_aw | clip_rt"),
     params: Path = typer.Option(Path("params.yaml"), help="params file"),
@@ -106,11 +125,13 @@ def pretrain(
     curves: Optional[Path] = typer.Option(None, help="step-wise curve CSV (default reports/curves/pretrain@<variant>.csv; "
                                                      "beside --metrics, or <out>/curve.csv, when those are given)"),
     resume: bool = typer.Option(False, "--resume", help="continue from <out>/checkpoints/last.pt"),
+    resume_auto: bool = typer.Option(False, "--resume-auto", help=RESUME_AUTO_HELP),
     log_every: int = typer.Option(10, help="print every N steps"),
 ) -> None:
     """Contrastive pretraining of one variant."""
     from lada.train import PretrainConfig
     from lada.train import pretrain as run
+    mode = _resume_mode(resume, resume_auto)
     p = _read(params)
     section = dict(p.get("pretrain") or {})
     overrides = (section.pop("variants", None) or {}).get(variant, {})
@@ -119,7 +140,8 @@ def pretrain(
                                         "model": p.get("model") or {}, "primitives": p.get("primitives") or {}})
     out, metrics, curves = _outputs("pretrain", variant, Path("models/pretrain") / variant, out, metrics, curves)
     with _tracked("pretrain", variant, p, ["seed", "model", "primitives", "pretrain"], curves) as tr:
-        result = run(cfg, out, log_fn=_printer(log_every, tr and tr.log_fn), resume=resume)
+        result = run(cfg, out, log_fn=_printer(log_every, tr and tr.log_fn, cfg.steps, f"pretrain@{variant}"),
+                     resume=mode)
         if tr is not None:
             tr.log_metrics_json(metrics, result)
 
@@ -136,12 +158,14 @@ def finetune(
     curves: Optional[Path] = typer.Option(None, help="step-wise curve CSV (default reports/curves/finetune@<variant>-<benchmark>.csv; "
                                                      "beside --metrics, or <out>/curve.csv, when those are given)"),
     resume: bool = typer.Option(False, "--resume", help="continue from <out>/checkpoints/last.pt"),
+    resume_auto: bool = typer.Option(False, "--resume-auto", help=RESUME_AUTO_HELP),
     log_every: int = typer.Option(10, help="print every N steps"),
 ) -> None:
     """Fine-tune one variant on one benchmark, or on several in turn (L1 action chunks; CLIP-RT* for clip_rt).
 
     Several benchmarks share one process so that short runs (the studies' 50-step fine-tunes) do
     not each pay the interpreter, torch and MLflow start-up (~9 s a process on 2 cores)."""
+    mode = _resume_mode(resume, resume_auto)
     p = _read(params)
     names = [b.strip() for b in benchmark.split(",") if b.strip()]
     known = sorted((p.get("finetune") or {}).get("benchmarks") or {})
@@ -152,7 +176,7 @@ def finetune(
         raise typer.BadParameter("--out, --metrics and --curves name one run: give them with a single --benchmark")
     cfgs = [_finetune_config(p, params, variant, b, pretrained) for b in names]   # every config checked first
     for b, cfg in zip(names, cfgs):
-        _finetune_one(p, cfg, f"{variant}-{b}", out, metrics, curves, resume, log_every)
+        _finetune_one(p, cfg, f"{variant}-{b}", out, metrics, curves, mode, log_every)
 
 
 def _finetune_config(p: dict[str, Any], params_path: Path, variant: str, benchmark: str,
@@ -173,11 +197,12 @@ def _finetune_config(p: dict[str, Any], params_path: Path, variant: str, benchma
 
 
 def _finetune_one(p: dict[str, Any], cfg: Any, name: str, out: Optional[Path], metrics: Optional[Path],
-                  curves: Optional[Path], resume: bool, log_every: int) -> None:
+                  curves: Optional[Path], resume: bool | str, log_every: int) -> None:
     from lada.train import finetune as run
     out, metrics, curves = _outputs("finetune", name, Path("models/finetune") / name, out, metrics, curves)
     with _tracked("finetune", name, p, ["seed", "model", "primitives", "finetune"], curves) as tr:
-        result = run(cfg, out, log_fn=_printer(log_every, tr and tr.log_fn), resume=resume)
+        result = run(cfg, out, log_fn=_printer(log_every, tr and tr.log_fn, cfg.steps, f"finetune@{name}"),
+                     resume=resume)
         if tr is not None:
             tr.log_metrics_json(metrics, result)
 

@@ -27,7 +27,7 @@ def expert_report(variants: list[str], inits: list[int] | range, max_steps: int 
     ``max_steps`` defaults to the variant's demonstration horizon (400; ThreePieceAssembly 500).
     """
     from lada.sim.demos import horizon
-    from lada.sim.rollout import wilson_interval
+    from lada.stats import wilson_interval
 
     rows = []
     for v in variants:
