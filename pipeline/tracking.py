@@ -109,6 +109,11 @@ def _client(uri: str):
     return MlflowClient(tracking_uri=uri)
 
 
+# The UI opens an experiment on the page its kind names; without the tag MLflow 3 guesses and may
+# open the GenAI (traces) page. The key and value are those the bundled UI sets from its kind menu.
+EXPERIMENT_KIND_TAG, EXPERIMENT_KIND = "mlflow.experimentKind", "custom_model_development"
+
+
 def _experiment_id(uri: str) -> str:
     """Get or create the experiment; the sqlite store keeps its artifacts under ``<root>/mlartifacts``."""
     client = _client(uri)
@@ -116,11 +121,13 @@ def _experiment_id(uri: str) -> str:
     try:
         exp = client.get_experiment_by_name(name)
         if exp is not None:
+            if exp.tags.get(EXPERIMENT_KIND_TAG) is None:       # made before the tag, or by hand
+                client.set_experiment_tag(exp.experiment_id, EXPERIMENT_KIND_TAG, EXPERIMENT_KIND)
             return exp.experiment_id
         location = None
         if uri.startswith("sqlite:///"):
             location = (Path(uri[len("sqlite:///"):]).parent / "mlartifacts").resolve().as_uri()
-        return client.create_experiment(name, artifact_location=location)
+        return client.create_experiment(name, artifact_location=location, tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND})
     except Exception as e:  # noqa: BLE001 -- any store failure means the same thing to a stage
         if type(e).__name__ == "RestException" and "RESOURCE_ALREADY_EXISTS" in str(e):
             return client.get_experiment_by_name(name).experiment_id   # a concurrent stage created it

@@ -333,3 +333,25 @@ def test_signals_failures_and_stale_runs_never_leave_a_run_running(tmp_path, mon
     assert now[stale[0].info.run_id].info.status == "KILLED" and "closed when held@x ran again" in \
         now[stale[0].info.run_id].data.tags["error"]
     assert all(r.info.status != "RUNNING" for r in now.values())
+
+
+def test_the_experiment_opens_in_the_training_view_and_failures_carry_the_error(tmp_path, monkeypatch):
+    """MLflow 3's UI picks an experiment's page from its kind tag; an untagged one may open on the
+    GenAI traces page. New and pre-existing experiments both get the training kind."""
+    from mlflow.tracking import MlflowClient
+
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    monkeypatch.delenv(T.PARENT_ENV, raising=False)
+    client = MlflowClient(uri)
+    old = client.create_experiment("made-by-hand")                      # no kind tag
+    for name in ("made-by-hand", "kind-test"):
+        monkeypatch.setenv("LADA_MLFLOW_EXPERIMENT", name)
+        with pytest.raises(ValueError, match="bad input"):
+            with T.stage_run("eval_libero", "lada", {"seed": 0}, keys=["seed"]) as run:
+                raise ValueError("bad input")
+        exp = client.get_experiment_by_name(name)
+        assert exp.tags.get("mlflow.experimentKind") == "custom_model_development", name
+        r = client.get_run(run.run_id)
+        assert r.info.status == "FAILED" and "bad input" in r.data.tags.get("error", "")
+    assert client.get_experiment_by_name("made-by-hand").experiment_id == old
