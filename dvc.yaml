@@ -366,10 +366,7 @@ stages:
             cache: false
 
   embeddings:                              # the t-SNE figure
-    cmd: >-
-      lada embeddings --checkpoint models/pretrain/lada/model.pt
-      --frames data/labelled/libero_90 --frames data/labelled/Stack_D0 --frames data/labelled/StackThree_D0
-      --frames data/labelled/Threading_D0 --frames data/labelled/Coffee_D0
+    cmd: lada embeddings --checkpoint models/pretrain/lada/model.pt   # frames: params embeddings.datasets
     deps:
       - models/pretrain/lada
       - data/labelled
@@ -388,6 +385,8 @@ stages:
       - pipeline/stages/embeddings.py
     params:
       - pretrain.heldout_fraction
+      - pretrain.sources
+      - embeddings
     outs:
       - reports/figures/tsne.png:
           cache: false

@@ -201,6 +201,9 @@ generalization:                  # LIBERO-Goal (paper §4.3); the held-out instr
   ratios: [0, 100]               # the ratios evaluated (paper: 0, 20, 50, 100)
   trials: 20                     # init states per held-out instruction: 20 episodes a bar
 
+embeddings:                      # the t-SNE figure: held-out frames of these pretraining datasets
+  datasets: [libero_90, Stack_D0, StackThree_D0, Threading_D0, Coffee_D0]
+
 multitask:                       # MimicGen single- vs multi-task (paper's multi-task figure)
   tasks: {Stack: Stack_D0, StackThree: StackThree_D0, Threading: Threading_D0}
 

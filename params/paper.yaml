@@ -260,6 +260,9 @@ generalization:
   - 50
   - 100
   trials: 50
+embeddings:                      # the t-SNE figure: held-out frames of these pretraining datasets
+  datasets: [fractal20220817_data, bridge_orig, taco_play, furniture_bench]   # the OXE pretraining corpus
+
 multitask:
   tasks:
     Stack: Stack_D0

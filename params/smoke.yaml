@@ -2,6 +2,8 @@
 # training steps, one 24-step episode a table cell). It checks the plumbing end to end, in CI
 # (`scripts/smoke_repro.sh`) and by hand; its numbers carry no signal and its tables say so.
 # Used like the paper profile: `cp params/smoke.yaml params.yaml` in a scratch copy, then `dvc repro`.
+# Held-out fractions of 0.3: the split hashes episode ids, and at two demonstrations a task 0.3
+# keeps one episode on each side of every single-source fine-tune (blake2b of the ids, computed).
 profile: smoke (tiny)
 seed: 0
 primitives:
@@ -103,7 +105,7 @@ pretrain:
     Stack_D0: data/labelled/Stack_D0
     StackThree_D0: data/labelled/StackThree_D0
     Threading_D0: data/labelled/Threading_D0
-  heldout_fraction: 0.5
+  heldout_fraction: 0.3
   threads: 2
   batch_size: 32
   steps: 20
@@ -120,7 +122,7 @@ pretrain:
     lr: 0.001
     warmup_steps: 2
 finetune:
-  heldout_fraction: 0.5
+  heldout_fraction: 0.3
   threads: 2
   batch_size: 32
   steps: 20
@@ -188,19 +190,19 @@ finetune:
     single_Stack:
       chunk: 4
       steps: 10
-      heldout_fraction: 0.5
+      heldout_fraction: 0.3
       sources:
         Stack_D0: data/labelled/Stack_D0
     single_StackThree:
       chunk: 4
       steps: 10
-      heldout_fraction: 0.5
+      heldout_fraction: 0.3
       sources:
         StackThree_D0: data/labelled/StackThree_D0
     single_Threading:
       chunk: 4
       steps: 10
-      heldout_fraction: 0.5
+      heldout_fraction: 0.3
       sources:
         Threading_D0: data/labelled/Threading_D0
 eval:
@@ -246,6 +248,12 @@ generalization:
   - 0
   - 100
   trials: 1
+embeddings:
+  datasets:
+  - libero_90
+  - Stack_D0
+  - StackThree_D0
+  - Threading_D0
 multitask:
   tasks:
     Stack: Stack_D0

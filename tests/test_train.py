@@ -511,3 +511,15 @@ def test_training_stages_resume_an_interrupted_dvc_repro():
         assert "--resume-auto" in st.cmds[0].split(), name
         runs = [o for o in st.outs if o.path.startswith("models/")]
         assert runs and all(o.persist for o in runs), name
+
+
+def test_every_profile_names_its_t_sne_datasets_among_its_pretraining_sources():
+    """The embeddings stage reads its frames from params (embeddings.datasets -> pretrain.sources),
+    so a profile without libero_90/Coffee_D0 (paper: OXE; smoke: four datasets) still runs it."""
+    import yaml
+    root = Path(__file__).resolve().parents[1]
+    for f in ("params.yaml", "params/paper.yaml", "params/smoke.yaml"):
+        p = yaml.safe_load((root / f).read_text())
+        names = p["embeddings"]["datasets"]
+        assert names and set(names) <= set(p["pretrain"]["sources"]), f
+    assert "--frames" not in (root / "dvc.yaml").read_text().split("embeddings:", 1)[1].split("deps:", 1)[0]
