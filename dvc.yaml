@@ -9,7 +9,7 @@ stages:
         lada demos --suite ${key} --tasks ${item.tasks} --per-task ${item.per_task}
         --workers ${demos.workers} --frame-stride ${demos.frame_stride}
         --image-encoding ${demos.image_encoding} --out data/demos/${key}
-      deps:                                # lada/sim: lada.sim.demos.recording_sources() (not rollout.py); then
+      deps:                                # lada/sim: lada.sim.demos.recording_sources() (not the evaluator); then
                                            # the RLDS writer and the stage module (tests/test_flows.py)
         - lada/sim/__init__.py
         - lada/sim/base.py

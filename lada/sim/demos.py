@@ -81,7 +81,7 @@ def state_path(out: Path, task: TaskSpec, idx: int) -> Path:
     return out / "states" / task.name / f"{idx:03d}.npz"
 
 
-EVALUATION_ONLY = ("rollout.py",)     # lada.sim modules no recording runs (the policy evaluator)
+EVALUATION_ONLY = ("episode.py", "pool.py", "records.py", "rollout.py")   # the policy evaluator: no recording runs them
 
 
 def recording_sources() -> list[Path]:
