@@ -29,7 +29,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from lada import reported as R
-from lada.stats import wilson_interval  # noqa: F401  (re-exported: lada.report.wilson_interval)
+from lada.stats import PairedDiff, newcombe_paired_interval, paired_difference, wilson_interval  # noqa: F401
 
 DASH = "—"
 DEFAULT_VARIANTS = ("lada", "no_scl", "no_aw", "clip_rt")
@@ -70,48 +70,6 @@ def pooled(rates: Sequence[Rate | None]) -> Rate | None:
     if not rates or any(r is None for r in rates):
         return None
     return Rate.of(sum(r.k for r in rates), sum(r.n for r in rates))
-
-
-@dataclass(frozen=True)
-class PairedDiff:
-    """``a - b`` in percentage points over ``n`` paired episodes, with its 95% interval."""
-
-    diff: float
-    lo: float
-    hi: float
-    n: int
-    unpaired: int = 0                 # episodes of either side with no partner (left out)
-
-
-def newcombe_paired_interval(a: int, b: int, c: int, d: int, z: float = 1.96) -> tuple[float, float, float]:
-    """Difference p1 - p2 of two paired proportions and its 95% interval (Newcombe 1998, method 10:
-    the hybrid score interval without continuity correction, built from the two Wilson intervals
-    and the phi correlation of the pairs). ``a``: both succeed, ``b``: only the first, ``c``: only
-    the second, ``d``: neither. Proportions in [0, 1]; n = 0 gives (0, -1, 1)."""
-    n = a + b + c + d
-    if n == 0:
-        return 0.0, -1.0, 1.0
-    p1, p2 = (a + b) / n, (a + c) / n
-    (l1, l2), (u1, u2) = wilson_interval(np.array([a + b, a + c]), np.array([n, n]), z)
-    denom = float(a + b) * (c + d) * (a + c) * (b + d)
-    phi = (a * d - b * c) / math.sqrt(denom) if denom > 0 else 0.0
-    delta = math.sqrt(max((p1 - l1) ** 2 - 2 * phi * (p1 - l1) * (u2 - p2) + (u2 - p2) ** 2, 0.0))
-    eps = math.sqrt(max((u1 - p1) ** 2 - 2 * phi * (u1 - p1) * (p2 - l2) + (p2 - l2) ** 2, 0.0))
-    theta = p1 - p2
-    return theta, max(theta - delta, -1.0), min(theta + eps, 1.0)
-
-
-def paired_difference(first: Mapping[str, int], second: Mapping[str, int]) -> PairedDiff:
-    """``first - second`` success over the episodes both were rolled out on (``episode key -> 0|1``,
-    the eval summaries' ``episodes``), in percentage points with Newcombe's paired interval."""
-    common = sorted(set(first) & set(second))
-    x = np.array([int(first[k]) for k in common], dtype=int)
-    y = np.array([int(second[k]) for k in common], dtype=int)
-    a, b = int(np.sum(x & y)), int(np.sum(x & (1 - y)))
-    c, d = int(np.sum((1 - x) & y)), int(np.sum((1 - x) & (1 - y)))
-    theta, lo, hi = newcombe_paired_interval(a, b, c, d)
-    unpaired = len(set(first) ^ set(second))
-    return PairedDiff(100.0 * theta, 100.0 * lo, 100.0 * hi, len(common), unpaired)
 
 
 def load_metrics(metrics_dir: str | os.PathLike[str]) -> list[dict[str, Any]]:

@@ -19,7 +19,6 @@ Usage in a stage::
 from __future__ import annotations
 
 import contextlib
-import importlib.metadata
 import json
 import math
 import os
@@ -109,8 +108,7 @@ def _client(uri: str):
     return MlflowClient(tracking_uri=uri)
 
 
-# The UI opens an experiment on the page its kind names; without the tag MLflow 3 guesses and may
-# open the GenAI (traces) page. The key and value are those the bundled UI sets from its kind menu.
+# the page the UI opens an experiment on (untagged, MLflow 3 may pick GenAI): its kind menu's values
 EXPERIMENT_KIND_TAG, EXPERIMENT_KIND = "mlflow.experimentKind", "custom_model_development"
 
 
@@ -242,23 +240,6 @@ class StageRun:
         else:
             client.log_artifact(self.run_id, str(p), artifact_path)
 
-    def log_checkpoint_model(self, model: Any, input_example: Any, name: str = "model",
-                             pip_requirements: list[str] | None = None,
-                             metadata: Mapping[str, Any] | None = None) -> str:
-        """Log a ``torch.nn.Module`` as an MLflow pytorch model; return its model URI.
-
-        ``input_example`` (numpy array or dict of arrays, what ``model(...)`` takes) gives the
-        signature; explicit ``pip_requirements`` skip MLflow's 13–20 s requirement inference.
-        """
-        import mlflow
-        import mlflow.pytorch
-        reqs = pip_requirements if pip_requirements is not None else _pinned(
-            ["torch", "torchvision", "open_clip_torch", "numpy"])
-        with _activated(self):
-            info = mlflow.pytorch.log_model(model, name=name, input_example=input_example,
-                                            pip_requirements=reqs, metadata=dict(metadata or {}))
-        return info.model_uri
-
     def _write_curve(self) -> None:
         if self.curve_path is None or not self._curve:
             return
@@ -273,27 +254,6 @@ def _fmt(v: float | None) -> str:
     if v is None:
         return ""
     return str(int(v)) if float(v).is_integer() and abs(v) < 1e15 else repr(float(v))
-
-
-def _pinned(dists: list[str]) -> list[str]:
-    out = []
-    for d in dists:
-        with contextlib.suppress(importlib.metadata.PackageNotFoundError):
-            out.append(f"{d}=={importlib.metadata.version(d)}")
-    return out
-
-
-@contextlib.contextmanager
-def _activated(run: StageRun) -> Iterator[None]:
-    """Make ``run`` the fluent API's active run for calls (log_model) that only use the active run."""
-    import mlflow
-    active = mlflow.active_run()
-    if active is not None and active.info.run_id == run.run_id:
-        yield
-        return
-    mlflow.set_tracking_uri(run.uri)
-    with mlflow.start_run(run_id=run.run_id):
-        yield
 
 
 _CURRENT: list[StageRun] = []
@@ -316,10 +276,6 @@ def log_metrics_json(path: str | os.PathLike[str], metrics: Mapping[str, Any]) -
 
 def log_artifact(path: str | os.PathLike[str], artifact_path: str | None = None) -> None:
     current().log_artifact(path, artifact_path)
-
-
-def log_checkpoint_model(model: Any, input_example: Any, name: str = "model", **kw: Any) -> str:
-    return current().log_checkpoint_model(model, input_example, name, **kw)
 
 
 def run_tags(stage: str, item: str | None, params: Mapping[str, Any], keys: list[str] | None,
