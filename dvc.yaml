@@ -77,6 +77,7 @@ stages:
       deps:
         - data/labelled
         - lada/train
+        - lada/hashing.py
         - lada/model.py
         - lada/losses.py
         - lada/soft_labels.py
@@ -109,6 +110,7 @@ stages:
         - models/pretrain/${item.variant}
         - data/labelled
         - lada/train
+        - lada/hashing.py
         - lada/model.py
         - lada/losses.py
         - lada/soft_labels.py
@@ -153,6 +155,7 @@ stages:
         - models/pretrain/${item}
         - data/labelled
         - lada/train
+        - lada/hashing.py
         - lada/model.py
         - lada/losses.py
         - lada/soft_labels.py
@@ -246,6 +249,7 @@ stages:
         - lada/sim
         - lada/policy.py
         - lada/hashing.py
+        - lada/stats.py
         - lada/model.py
         - lada/train
         - lada/baselines/clip_rt.py
@@ -277,6 +281,7 @@ stages:
         - lada/sim
         - lada/policy.py
         - lada/hashing.py
+        - lada/stats.py
         - lada/model.py
         - lada/train
         - lada/baselines/clip_rt.py
@@ -309,6 +314,7 @@ stages:
         - lada/sim
         - lada/policy.py
         - lada/hashing.py
+        - lada/stats.py
         - pipeline/stages/studies.py
         - lada/model.py
         - lada/train
@@ -343,6 +349,7 @@ stages:
         - lada/sim
         - lada/policy.py
         - lada/hashing.py
+        - lada/stats.py
         - pipeline/stages/studies.py
         - lada/model.py
         - lada/train
@@ -400,6 +407,7 @@ stages:
       - reports/metrics
       - reports/curves
       - lada/report.py
+      - lada/stats.py
       - lada/reported.py
       - pipeline/stages/report.py
     params:
