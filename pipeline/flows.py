@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import collections
 import json
+import logging
 import os
 import re
 import shlex
@@ -29,6 +30,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from prefect import flow, get_run_logger, task
+from prefect.exceptions import MissingContextError
 from prefect.futures import wait
 from prefect.task_runners import ProcessPoolTaskRunner
 
@@ -80,7 +82,10 @@ def _run_cmd(name: str, cmds: list[str], cwd: str, env: dict[str, str], clear: l
                 shutil.rmtree(p)
             elif p.exists() or p.is_symlink():
                 p.unlink()
-    logger = get_run_logger()
+    try:
+        logger = get_run_logger()
+    except MissingContextError:                # called outside a flow run (tests, scripts)
+        logger = logging.getLogger("pipeline.flows")
     # unbuffered children: their lines reach the Prefect UI as they are printed
     full_env = {**tool_env(), "PYTHONUNBUFFERED": "1", **env}
     logs = []
