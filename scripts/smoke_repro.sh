@@ -11,7 +11,7 @@ git clone -q --no-hardlinks "$root" "$work/repo"
 cd "$work/repo"
 cp params/smoke.yaml params.yaml
 # this clone's code and store, the checkout's venv; the decimated-mesh cache is content-addressed
-export PATH="$root/.venv/bin:$PATH" PYTHONPATH="$work/repo" LADA_ROOT="$work/repo"
+export PATH="${VENV:-$root/.venv}/bin:$PATH" PYTHONPATH="$work/repo" LADA_ROOT="$work/repo"
 export LADA_MESH_CACHE="${LADA_MESH_CACHE:-$root/data/meshes}"
 export MUJOCO_GL="${MUJOCO_GL:-egl}" PYOPENGL_PLATFORM="${PYOPENGL_PLATFORM:-egl}" HF_HUB_OFFLINE=1
 export MLFLOW_DISABLE_TELEMETRY=true DO_NOT_TRACK=1
