@@ -15,7 +15,7 @@ TABLES = ("libero", "mimicgen")      # Table 3 re-arranges Table 1's measured ro
 
 
 def measured_block(tables_dir: Path) -> str:
-    """Each table's title, header and '(ours)' rows as markdown, then the tables' notes, each once."""
+    """Each table's title, header and '(ours)' rows, and the notes an earlier table did not give."""
     parts, seen_notes = [], []
     for name in TABLES:
         path = tables_dir / f"{name}.md"
@@ -27,10 +27,11 @@ def measured_block(tables_dir: Path) -> str:
         if len(rows) < 2:
             raise ValueError(f"{path}: no markdown table")
         ours = [x for x in rows[2:] if "(ours)" in x]
-        seen_notes += [x for x in lines if x.startswith("- ") and x not in seen_notes]
+        notes = [x for x in lines if x.startswith("- ") and x not in seen_notes]   # each note once
+        seen_notes += notes
         parts.append("\n".join([f"**{title[4:]}** (measured rows; [all rows]({path.relative_to(ROOT).as_posix()}))",
-                                "", rows[0], rows[1], *ours]))
-    return "\n\n".join(parts + ["\n".join(seen_notes)])
+                                "", rows[0], rows[1], *ours, "", *notes]))
+    return "\n\n".join(parts)
 
 
 def render(readme: str, block: str) -> str:

@@ -30,7 +30,7 @@ RUNNER = textwrap.dedent("""
                          deterministic=True, seed=5, optim={{"warmup_steps": 2, "lr": 1e-3}})
     def log(metrics, step):
         with open(rows, "a") as f:                    # what a curve writer (CSV, MLflow) receives
-            f.write(json.dumps({{"step": step, **metrics}}) + "\n")
+            f.write(json.dumps({{"step": step, **metrics}}) + "\\n")
         if step == kill_at and "L_a" in metrics:
             os.kill(os.getpid(), signal.SIGKILL)      # no clean-up, no atexit: a real crash
     pretrain(cfg, out, log_fn=log, resume=resume, train_data=PretrainItems(20, size=32, seed=2),

@@ -349,3 +349,14 @@ def test_one_wilson_for_the_evaluator_and_the_tables():
     for k, n in ((3, 2), (-1, 4), (np.array([1, 5]), np.array([2, 4]))):
         with pytest.raises(ValueError, match="0 <= k <= n"):
             wilson_interval(k, n)
+
+
+def test_the_readme_results_are_the_committed_tables():
+    """README's results block is written from reports/tables by scripts/readme_results.py: a table
+    regenerated without the README (or a number typed by hand) fails here."""
+    import subprocess
+    import sys
+    root = Path(__file__).resolve().parents[1]
+    r = subprocess.run([sys.executable, str(root / "scripts" / "readme_results.py"), "--check"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
