@@ -161,12 +161,13 @@ def main() -> None:
         print(f"{'batched_vs_one_env_per_worker':30s} {r:6.2f}  (target >= 1.5)  {'ok' if r >= 1.5 else 'BELOW'}")
         return
     from lada.sim.base import get_suite
-    from lada.sim.rollout import _LOCAL_CACHE, ConstantPolicy, evaluate
+    from lada.sim.pool import LOCAL_CACHE
+    from lada.sim.rollout import ConstantPolicy, evaluate
 
     task = get_suite("libero_object")[0]
     over = {"max_steps": args.max_steps, "action_chunk": 8}
     proto = task.protocol.__class__(**{**task.protocol.__dict__, **over})
-    env = _LOCAL_CACHE.get(task, proto)        # the evaluator's own in-process env: same build, same renders
+    env = LOCAL_CACHE.get(task, proto)         # the evaluator's own in-process env: same build, same renders
     env.render()                                # warm the GL context out of the timings
     n = args.episodes
     res: dict[str, float] = {}
