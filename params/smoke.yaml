@@ -1,6 +1,6 @@
 # The SMOKE profile: the whole DAG on the least data that runs it (two demonstrations a task, 20
-# training steps, one 24-step episode a table cell). It checks the plumbing end to end, in CI
-# (`scripts/smoke_repro.sh`) and by hand; its numbers carry no signal and its tables say so.
+# training steps, one 24-step episode a table cell). It checks the plumbing end to end
+# (`bash scripts/smoke_repro.sh`); its numbers carry no signal and its tables say so.
 # Used like the paper profile: `cp params/smoke.yaml params.yaml` in a scratch copy, then `dvc repro`.
 # Held-out fractions of 0.3: the split hashes episode ids, and at two demonstrations a task 0.3
 # keeps one episode on each side of every single-source fine-tune (blake2b of the ids, computed).

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The whole DAG on params/smoke.yaml, in a scratch clone of HEAD (this checkout, its dvc.lock,
 # reports/ and mlflow.db are not touched), then scripts/check_reports.py on what it wrote.
-# CI runs it after the tests (.ci/run); by hand: `bash scripts/smoke_repro.sh` after `make setup`.
+# By hand: `bash scripts/smoke_repro.sh` after `make setup` (not yet part of .ci/run: see docs/measurements.md).
 # KEEP=1 keeps the scratch clone for a look (its path is printed); it is removed otherwise.
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
