@@ -22,6 +22,7 @@ A checkpoint is one dict of tensors and plain types:
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import random
 import subprocess
@@ -142,9 +143,15 @@ def inputs_fingerprint(sources: Mapping[str, str | os.PathLike[str]] | None = No
         d = Path(folder)
         if not d.is_dir():
             raise FileNotFoundError(f"data source {name!r}: no folder {d}")
+        # the label stage already hashed its parts (label_manifest.json): reuse those digests rather
+        # than re-read every Parquet byte at each start (terabytes at paper scale)
+        manifest = d / "label_manifest.json"
+        known = ({q["file"]: q["sha256"] for q in json.loads(manifest.read_text()).get("parts", []) if "sha256" in q}
+                 if manifest.is_file() else {})
         h = hashlib.sha256()
         for f in sorted(x for x in d.rglob("*") if x.is_file()):
-            h.update(f.relative_to(d).as_posix().encode() + b"\0" + file_sha256(f).encode() + b"\0")
+            rel = f.relative_to(d).as_posix()
+            h.update(rel.encode() + b"\0" + (known.get(rel) or file_sha256(f)).encode() + b"\0")
         out[f"data/{name}"] = h.hexdigest()[:16]
     if pretrained:
         out["pretrained"] = file_sha256(pretrained)[:16]
