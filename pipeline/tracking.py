@@ -8,6 +8,8 @@ environment variable ``LADA_PARENT_RUN_ID`` (DVC and Prefect both pass the envir
 The store is ``sqlite:///mlflow.db`` at the project root (``$LADA_ROOT``, else the checkout holding
 this package; not the working directory) unless ``MLFLOW_TRACKING_URI`` says otherwise (e.g. ``http://127.0.0.1:5000``); artifacts of the sqlite store go to ``mlartifacts/``.
 An unreachable store fails the stage at :func:`stage_run` entry, before any compute.
+``LADA_TRACKING=0`` switches MLflow off: the stages still write every output DVC declares, since
+those files are written by :mod:`pipeline.outputs`, which this module only mirrors.
 
 Usage in a stage::
 
@@ -32,16 +34,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
+from pipeline import outputs
 from pipeline.params import dvc_experiment, flatten, git_info, params_hash, select
 
 os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
 
 PARENT_ENV = "LADA_PARENT_RUN_ID"
+TRACKING_ENV = "LADA_TRACKING"
 EXPERIMENT_ENV = "LADA_MLFLOW_EXPERIMENT"
 DEFAULT_EXPERIMENT = "lada"
 _BAD_KEY = re.compile(r"[^A-Za-z0-9_\-. /]")
 _PARAM_VALUE_MAX = 6000          # MLflow 3's limit on a param value's length
-_LIST_MAX = 4                    # longer numeric lists are data, not metrics
 _BATCH = 100                     # params per log_batch call (MLflow's limit)
 _METRICS_PER_BATCH = 1000        # metrics per log_batch call (MLflow's limit)
 _FLUSH_SECONDS = 10.0            # buffered step-wise metrics reach MLflow at most this late
@@ -137,52 +140,38 @@ def _key(k: str) -> str:
 
 
 def numeric_items(metrics: Mapping[str, Any]) -> dict[str, float]:
-    """Flattened numeric leaves of ``metrics`` (bools as 0/1); a short list of numbers (an interval
-    ``ci95: [lo, hi]``) becomes ``key.0``, ``key.1``, ...; strings, other lists and None are not metrics."""
-    out: dict[str, float] = {}
-    items: list[tuple[str, Any]] = []
-    for k, v in flatten(metrics).items():
-        if isinstance(v, (list, tuple)) and 0 < len(v) <= _LIST_MAX and all(
-                isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
-            items.extend((f"{k}.{i}", x) for i, x in enumerate(v))
-        else:
-            items.append((k, v))
-    for k, v in items:
-        if isinstance(v, bool):
-            out[_key(k)] = float(v)
-        elif isinstance(v, (int, float)) or (hasattr(v, "__float__") and not isinstance(v, (str, bytes))):
-            try:
-                out[_key(k)] = float(v)
-            except (TypeError, ValueError):
-                continue
-    return out
+    """:func:`pipeline.outputs.numeric_items` with keys cleaned to MLflow's allowed characters."""
+    return outputs.numeric_items(metrics, _key)
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
+def enabled() -> bool:
+    """Tracking is on unless ``LADA_TRACKING`` is ``0``/``off``/``false``: then a stage still
+    writes every DVC output (:mod:`pipeline.outputs`) and nothing reaches MLflow."""
+    return os.environ.get(TRACKING_ENV, "1").strip().lower() not in ("0", "off", "false", "no")
 
 
 @dataclass
 class StageRun:
     """The active stage run. ``log_fn`` is what the library's ``log_fn(metrics, step)`` receives.
 
-    Step-wise metrics are buffered and sent in batches (at most ``_FLUSH_SECONDS`` late, and at
-    the end of the run): one synchronous sqlite ``log_batch`` per training step cost 17 ms, ~10 s
-    of a 600-step fine-tune on the 2-core machine (cProfile of ``lada finetune``).
+    The DVC outputs (curve CSV, metrics JSON) are written by :mod:`pipeline.outputs`; this class
+    mirrors them to MLflow. ``run_id`` None: tracking is off (:func:`enabled`) and only the files
+    are written. Step-wise metrics are buffered and sent in batches (at most ``_FLUSH_SECONDS``
+    late, and at the end of the run): one synchronous sqlite ``log_batch`` per training step cost
+    17 ms, ~10 s of a 600-step fine-tune on the 2-core machine (cProfile of ``lada finetune``).
     """
 
-    run_id: str
+    run_id: str | None
     name: str
     uri: str
     curve_path: Path | None = None
-    _curve: list[dict[str, float]] = field(default_factory=list, repr=False)
+    _curve: outputs.Curve = field(init=False, repr=False)
     _pending: list[Any] = field(default_factory=list, repr=False)
     _last_flush: float = field(default_factory=time.monotonic, repr=False)
     _mlflow_client: Any = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        self._curve = outputs.Curve(self.curve_path)
 
     def client(self) -> Any:
         if self._mlflow_client is None:
@@ -190,8 +179,10 @@ class StageRun:
         return self._mlflow_client
 
     def _metrics(self, metrics: Mapping[str, Any], step: int | None) -> tuple[dict[str, float], list[Any]]:
-        from mlflow.entities import Metric
         vals = numeric_items(metrics)
+        if self.run_id is None:
+            return vals, []
+        from mlflow.entities import Metric
         ts = int(time.time() * 1000)
         return vals, [Metric(k, v if math.isfinite(v) else float("nan"), ts, int(step or 0))
                       for k, v in vals.items()]
@@ -201,19 +192,18 @@ class StageRun:
             self.client().log_batch(self.run_id, metrics=ms[i:i + _METRICS_PER_BATCH])
 
     def log_metrics(self, metrics: Mapping[str, Any], step: int | None = None) -> dict[str, float]:
-        """Log the numeric leaves of ``metrics`` (flattened with '.') now; return what was logged."""
+        """Log the numeric leaves of ``metrics`` (flattened with '.') now; return them."""
         vals, ms = self._metrics(metrics, step)
         self._send(ms)
         return vals
 
     def log_fn(self, metrics: Mapping[str, Any], step: int) -> None:
-        """Step-wise curves: to MLflow (buffered, see the class) and to the curve CSV if any."""
+        """Step-wise curves: to the curve CSV if any, and to MLflow (buffered, see the class)."""
         vals, ms = self._metrics(metrics, step)
+        self._curve.add(step, vals)
         self._pending.extend(ms)
         if len(self._pending) >= _METRICS_PER_BATCH or time.monotonic() - self._last_flush >= _FLUSH_SECONDS:
             self.flush()
-        if self.curve_path is not None:
-            self._curve.append({"step": float(step), **vals})
 
     def flush(self) -> None:
         """Send the buffered step-wise metrics."""
@@ -223,59 +213,64 @@ class StageRun:
             self._send(pending)
 
     def log_metrics_json(self, path: str | os.PathLike[str], metrics: Mapping[str, Any]) -> None:
-        """Write the DVC metrics JSON and log the same dict's numeric leaves to MLflow."""
-        p = Path(path)
-        _atomic_write_text(p, json.dumps(metrics, indent=2, sort_keys=True, default=str) + "\n")
+        """Write the DVC metrics JSON (:func:`pipeline.outputs.write_metrics`), then mirror its
+        numeric leaves and the file itself to MLflow."""
+        p = outputs.write_metrics(path, metrics)
         self.log_metrics(metrics)
         self.log_artifact(p, "metrics")
 
     def log_artifact(self, path: str | os.PathLike[str], artifact_path: str | None = None) -> None:
-        """A file (table, figure, video) or a whole folder."""
+        """A file (table, figure, video) or a whole folder, copied into the run's artifacts."""
         p = Path(path)
         if not p.exists():
             raise FileNotFoundError(f"artifact to log does not exist: {p}")
+        if self.run_id is None:
+            return
         client = self.client()
         if p.is_dir():
             client.log_artifacts(self.run_id, str(p), artifact_path)
         else:
             client.log_artifact(self.run_id, str(p), artifact_path)
 
-    def _write_curve(self) -> None:
-        if self.curve_path is None or not self._curve:
-            return
-        cols = ["step"] + sorted({k for row in self._curve for k in row} - {"step"})
-        lines = [",".join(cols)]
-        for row in self._curve:
-            lines.append(",".join(_fmt(row.get(c)) for c in cols))
-        _atomic_write_text(self.curve_path, "\n".join(lines) + "\n")
+    def log_checkpoint(self, path: str | os.PathLike[str], name: str, metrics: Mapping[str, Any] | None = None,
+                       params: Mapping[str, Any] | None = None, model_type: str = "lada",
+                       load: str | None = None) -> str | None:
+        """Register a checkpoint as an MLflow model of this run, without copying its bytes.
 
+        The checkpoint stays where DVC caches it (a fine-tuned tiny model is 36 MB, a ViT-L/14 one
+        ~1.7 GB; a copy per run would double the disk a study takes), so it is an *external*
+        LoggedModel: the experiment's Models tab lists it with its source run, ``params`` (flattened),
+        ``metrics`` (numeric leaves) and tags naming the file, its sha256 and how to use it (``load``,
+        default: ``lada.policy.load_policy(<path>)``, which rebuilds a fine-tuned policy). Returns the model id (None when tracking is off)."""
+        p = Path(path)
+        if not p.is_file():
+            raise FileNotFoundError(f"checkpoint to log does not exist: {p}")
+        if self.run_id is None:
+            return None
+        import mlflow
+        from lada.hashing import file_sha256
+        tags = {"lada.checkpoint": str(p), "lada.checkpoint.sha256": file_sha256(p),
+                "lada.checkpoint.bytes": str(p.stat().st_size),
+                "lada.load": load or f"lada.policy.load_policy({str(p)!r})"}
+        flat = {_key(k): (v if isinstance(v, str) else json.dumps(v, default=str))[:_PARAM_VALUE_MAX]
+                for k, v in flatten(params or {}).items()}
+        run = self.client().get_run(self.run_id)
+        model = mlflow.create_external_model(name=name, source_run_id=self.run_id, tags=tags, params=flat,
+                                             model_type=model_type, experiment_id=run.info.experiment_id)
+        vals = numeric_items(metrics or {})
+        if vals:
+            from mlflow.entities import Metric
+            ts = int(time.time() * 1000)
+            ms = [Metric(k, v if math.isfinite(v) else float("nan"), ts, 0, model_id=model.model_id)
+                  for k, v in vals.items()]
+            self._send(ms)
+        return model.model_id
 
-def _fmt(v: float | None) -> str:
-    if v is None:
-        return ""
-    return str(int(v)) if float(v).is_integer() and abs(v) < 1e15 else repr(float(v))
-
-
-_CURRENT: list[StageRun] = []
-
-
-def current() -> StageRun:
-    if not _CURRENT:
-        raise RuntimeError("no active stage run: call this inside `with stage_run(...)`")
-    return _CURRENT[-1]
-
-
-def log_fn(metrics: Mapping[str, Any], step: int) -> None:
-    """The library's injected logger, bound to the active stage run."""
-    current().log_fn(metrics, step)
-
-
-def log_metrics_json(path: str | os.PathLike[str], metrics: Mapping[str, Any]) -> None:
-    current().log_metrics_json(path, metrics)
-
-
-def log_artifact(path: str | os.PathLike[str], artifact_path: str | None = None) -> None:
-    current().log_artifact(path, artifact_path)
+    def write_outputs(self) -> None:
+        """The curve CSV (once, at the end of the run), mirrored to MLflow."""
+        written = self._curve.write()
+        if written is not None:
+            self.log_artifact(written, "curves")
 
 
 def run_tags(stage: str, item: str | None, params: Mapping[str, Any], keys: list[str] | None,
@@ -310,11 +305,18 @@ def stage_run(stage: str, item: str | None, params: Mapping[str, Any], parent: s
     first; the run ends FAILED if the body raises (tagged ``error``), KILLED on SIGTERM or SIGINT;
     a RUNNING run of the same name whose process is gone (SIGKILL) is closed KILLED first.
     """
+    name = f"{stage}@{item}" if item else stage
+    if not enabled():            # the stage's files only (pipeline.outputs); no store is touched
+        run = StageRun(None, name, "", Path(curve_path) if curve_path else None)
+        try:
+            yield run
+        finally:
+            run.write_outputs()
+        return
     uri = check_store()          # before importing mlflow (seconds): an unreachable store fails at once
     import mlflow
     exp = _experiment_id(uri)
     parent = parent or os.environ.get(PARENT_ENV) or None
-    name = f"{stage}@{item}" if item else stage
     chosen = select(params, keys)
     mlflow.set_tracking_uri(uri)
     close_stale_runs(uri, exp, name)
@@ -325,15 +327,11 @@ def stage_run(stage: str, item: str | None, params: Mapping[str, Any], parent: s
         with _signals_end_the_run():
             run = StageRun(active.info.run_id, name, uri, Path(curve_path) if curve_path else None)
             _log_params(run, chosen)
-            _CURRENT.append(run)
             try:
                 yield run
             finally:
-                _CURRENT.pop()
                 run.flush()
-                run._write_curve()
-                if run.curve_path is not None and run.curve_path.exists():
-                    run.log_artifact(run.curve_path, "curves")
+                run.write_outputs()          # a failed run keeps the curve up to its last step
         status = "FINISHED"
     except (StageKilled, KeyboardInterrupt) as e:
         status, error = "KILLED", f"killed by {e}" if isinstance(e, StageKilled) else "killed by SIGINT"
@@ -424,7 +422,10 @@ def start_parent(name: str, tags: Mapping[str, str] | None = None,
                  root: str | os.PathLike[str] | None = None) -> str:
     """Create the parent run that groups one ``dvc repro`` or one flow run, export its id in
     ``$LADA_PARENT_RUN_ID`` for the stage processes, and return it. Checks the store first.
-    ``root``: the project the flow runs (its ``mlflow.db`` unless ``$MLFLOW_TRACKING_URI``)."""
+    ``root``: the project the flow runs (its ``mlflow.db`` unless ``$MLFLOW_TRACKING_URI``).
+    Tracking off (:func:`enabled`): no run, returns ``""``."""
+    if not enabled():
+        return ""
     uri = check_store(tracking_uri(root))
     exp = _experiment_id(uri)
     g = git_info()
@@ -437,6 +438,8 @@ def start_parent(name: str, tags: Mapping[str, str] | None = None,
 
 def end_parent(run_id: str, status: str = "FINISHED", root: str | os.PathLike[str] | None = None) -> None:
     """Close the parent run (``FINISHED``/``FAILED``/``KILLED``) and drop it from the environment."""
+    if not run_id:
+        return
     _client(tracking_uri(root)).set_terminated(run_id, status)
     if os.environ.get(PARENT_ENV) == run_id:
         del os.environ[PARENT_ENV]

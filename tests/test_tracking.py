@@ -3,6 +3,7 @@ and the fail-fast check of an unreachable store."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import signal
@@ -153,11 +154,16 @@ def test_two_stage_pipeline_against_a_real_mlflow_server(tmp_path, monkeypatch):
             with T.stage_run("pretrain", "lada", params, keys=["seed", "pretrain"],
                              curve_path=tmp_path / "reports/curves/pretrain@lada.csv") as run:
                 for step in range(3):
-                    T.log_fn({"loss": {"il": 1.0 / (step + 1), "cl": 2.0}, "w_il": 0.25 * step}, step)
+                    run.log_fn({"loss": {"il": 1.0 / (step + 1), "cl": 2.0}, "w_il": 0.25 * step}, step)
             pretrain_id = run.run_id
             # The second stage gets its parent from the environment, as a `dvc repro` child would.
             with T.stage_run("eval_libero", "lada", params, keys=["eval"]) as run2:
-                T.log_metrics_json(metrics_path, eval_metrics)
+                run2.log_metrics_json(metrics_path, eval_metrics)
+                ckpt = tmp_path / "models" / "model.pt"
+                ckpt.parent.mkdir()
+                ckpt.write_bytes(b"weights" * 100)
+                model_id = run2.log_checkpoint(ckpt, "lada-libero", metrics={"heldout": {"l1": 0.25}},
+                                               params={"model": {"chunk": 8}}, model_type="lada-finetune")
         assert T.PARENT_ENV not in os.environ
 
         exp = json.loads(urllib.request.urlopen(
@@ -195,6 +201,14 @@ def test_two_stage_pipeline_against_a_real_mlflow_server(tmp_path, monkeypatch):
         arts = json.loads(urllib.request.urlopen(
             f"{uri}/api/2.0/mlflow/artifacts/list?run_id={run2.run_id}&path=metrics", timeout=10).read())
         assert [f["path"] for f in arts["files"]] == ["metrics/eval_libero@lada.json"]
+        # The checkpoint is an external LoggedModel of its run: listed, not copied.
+        from mlflow import MlflowClient
+        model = MlflowClient(uri).get_logged_model(model_id)
+        assert model.name == "lada-libero" and model.source_run_id == run2.run_id
+        assert model.tags["lada.checkpoint.sha256"] == hashlib.sha256(b"weights" * 100).hexdigest()
+        assert model.tags["lada.checkpoint"] == str(ckpt) and model.params == {"model.chunk": "8"}
+        assert {m.key: m.value for m in model.metrics} == {"heldout.l1": 0.25}
+        assert not list((tmp_path / "art").rglob("model.pt"))
     finally:
         _stop(server)
         log.close()
@@ -220,7 +234,7 @@ def test_step_metrics_are_batched_and_all_reach_the_store_even_when_the_stage_fa
     with pytest.raises(RuntimeError, match="boom at 449"):
         with T.stage_run("finetune", "lada", {"seed": 0}, keys=["seed"]) as run:
             for step in range(steps):
-                T.log_fn({"L1": 1.0 / (step + 1), "lr": 0.1, "grad_norm": float(step)}, step)
+                run.log_fn({"L1": 1.0 / (step + 1), "lr": 0.1, "grad_norm": float(step)}, step)
             raise RuntimeError("boom at 449")
     metric_calls = [n for n in calls if n]
     assert sum(metric_calls) == 3 * steps and len(metric_calls) <= 3     # not one call per step
@@ -355,3 +369,23 @@ def test_the_experiment_opens_in_the_training_view_and_failures_carry_the_error(
         r = client.get_run(run.run_id)
         assert r.info.status == "FAILED" and "bad input" in r.data.tags.get("error", "")
     assert client.get_experiment_by_name("made-by-hand").experiment_id == old
+
+
+def test_with_tracking_off_a_stage_still_writes_its_dvc_outputs_and_touches_no_store(tmp_path, monkeypatch):
+    """pipeline.outputs writes the metrics JSON and the curve CSV; MLflow only mirrors them."""
+    monkeypatch.setenv(T.TRACKING_ENV, "0")
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://127.0.0.1:9")      # would fail if it were used
+    monkeypatch.chdir(tmp_path)
+    curve = tmp_path / "reports" / "curves" / "x.csv"
+    with T.parent_run("repro") as parent:
+        with T.stage_run("finetune", "lada", {"seed": 0}, keys=["seed"], curve_path=curve) as run:
+            for step in (1, 2):
+                run.log_fn({"L1": 1.0 / step, "nested": {"a": step}}, step)
+            run.log_metrics_json(tmp_path / "reports" / "metrics" / "x.json", {"heldout": {"l1": 0.5}, "n": 3})
+            ckpt = tmp_path / "model.pt"
+            ckpt.write_bytes(b"w")
+            assert run.log_checkpoint(ckpt, "m") is None and run.run_id is None
+    assert parent == ""
+    assert json.loads((tmp_path / "reports" / "metrics" / "x.json").read_text()) == {"heldout": {"l1": 0.5}, "n": 3}
+    assert curve.read_text().splitlines() == ["step,L1,nested.a", "1,1,1", "2,0.5,2"]
+    assert not list(tmp_path.rglob("mlflow.db")) and not (tmp_path / "mlartifacts").exists()
