@@ -18,7 +18,15 @@ from typing import Any
 import numpy as np
 import torch
 
+from lada.variants import checkpoint_family, trained_name
+
 ACTION_SPACES = ("osc_pose", "canonical")
+
+
+def _trained_for(ck: dict[str, Any], cls: type) -> bool:
+    """Whether checkpoint ``ck`` was trained as a variant that ``cls`` serves (lada.variants)."""
+    family = checkpoint_family(ck)
+    return family is not None and issubclass(cls, family.policy_class())
 
 
 def build_model(path: str | Path, device: str) -> tuple[Any, dict[str, Any], float]:
@@ -75,7 +83,7 @@ class LadaPolicy:
     def from_checkpoint(cls, path: str | Path, action_space: str = "osc_pose", device: str = "cpu") -> "LadaPolicy":
         from lada.train.normalize import ActionNormalizer
         model, ck, crop = build_model(path, device)
-        if ck["kind"] != "finetune" or ck.get("objective_name") != "l1":
+        if ck["kind"] != "finetune" or not _trained_for(ck, cls):
             raise ValueError(f"{path}: LadaPolicy needs an L1 fine-tuning checkpoint (kind {ck['kind']!r}, "
                              f"objective {ck.get('objective_name')!r}); CLIP-RT* checkpoints load with ClipRtPolicy")
         return cls(model, ActionNormalizer(ck["action_stats"], ck["normalization"]), crop, action_space, device)
@@ -123,9 +131,9 @@ class ClipRtPolicy:
     def from_checkpoint(cls, path: str | Path, action_space: str = "osc_pose", repeat: int = 1,
                         device: str = "cpu") -> "ClipRtPolicy":
         model, ck, crop = build_model(path, device)
-        trained = ck.get("objective_name") if ck["kind"] == "finetune" else ck.get("variant")
-        if trained != "clip_rt":
-            raise ValueError(f"{path}: ClipRtPolicy needs a CLIP-RT* checkpoint (kind {ck['kind']!r}, objective {trained!r})")
+        if not _trained_for(ck, cls):
+            raise ValueError(f"{path}: ClipRtPolicy needs a CLIP-RT* checkpoint (kind {ck['kind']!r}, "
+                             f"objective {trained_name(ck)!r})")
         return cls(model, crop, action_space, repeat, device)
 
     def reset(self) -> None:
@@ -146,13 +154,12 @@ class ClipRtPolicy:
 
 
 def load_policy(path: str | Path, action_space: str = "osc_pose", device: str = "cpu") -> LadaPolicy | ClipRtPolicy:
-    """The right policy class for a checkpoint (CLIP-RT* or LaDA)."""
+    """The right policy class for a checkpoint: its variant's (lada.variants; LadaPolicy, whose
+    check names what is wrong, for a checkpoint of no known variant)."""
     from lada.train import checkpoint as C
-    ck = C.load(path)
-    trained = ck.get("objective_name") if ck["kind"] == "finetune" else ck.get("variant")
-    if trained == "clip_rt":
-        return ClipRtPolicy.from_checkpoint(path, action_space, device=device)
-    return LadaPolicy.from_checkpoint(path, action_space, device)
+    family = checkpoint_family(C.load(path))
+    cls = family.policy_class() if family is not None else LadaPolicy
+    return cls.from_checkpoint(path, action_space, device=device)
 
 
 class PolicyFactory:

@@ -29,10 +29,12 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from lada import reported as R
+from lada import variants as V
+from lada.variants import ABLATION_VARIANTS, BASELINE_VARIANT, REFERENCE_VARIANT, VARIANT_NAMES  # noqa: F401
 from lada.stats import PairedDiff, newcombe_paired_interval, paired_difference, wilson_interval  # noqa: F401
 
 DASH = "—"
-DEFAULT_VARIANTS = ("lada", "no_scl", "no_aw", "clip_rt")
+DEFAULT_VARIANTS = VARIANT_NAMES          # the registry's (lada.variants), in its order
 
 
 @dataclass(frozen=True)
@@ -134,12 +136,9 @@ def measured_rows(metrics: Iterable[Mapping[str, Any]], benchmark: str, suites: 
         per = (m or {}).get("per_suite", (m or {}).get("suite", {}))
         vals = tuple(rate_from_block(per.get(s), f"{(m or {}).get('_file', benchmark)}:{s}") for s in suites)
         eps = {k: int(x) for k, x in ((m or {}).get("episodes") or {}).items() if k.split("/")[0] in suites}
-        rows.append(MeasuredRow(v, R.VARIANT_NAMES.get(v, v), _source(m), vals, pooled(vals),
+        rows.append(MeasuredRow(v, V.label(v), _source(m), vals, pooled(vals),
                                 _fmt_params((m or {}).get("n_params")), eps or None))
     return with_paired(rows)
-
-
-REFERENCE_VARIANT = "lada"
 
 
 def with_paired(rows: Sequence[MeasuredRow], reference: str = REFERENCE_VARIANT) -> list[MeasuredRow]:
@@ -212,7 +211,6 @@ TABLES = {
                           "tab:ablation_libero", R.LIBERO_COLUMNS, R.LIBERO_SUITES, R.ABLATION, "libero",
                           paired=True),
 }
-ABLATION_VARIANTS = ("no_scl", "no_aw", "lada")
 
 
 def _notes(spec: TableSpec, rows: Sequence[MeasuredRow]) -> list[str]:
@@ -361,7 +359,7 @@ def _bars(ax: Any, groups: Sequence[str], series: Mapping[str, Sequence[Rate | N
 
 
 def plot_generalization(metrics: Sequence[Mapping[str, Any]], path: str | os.PathLike[str],
-                        variants: Sequence[str] = ("clip_rt", "lada")) -> Path:
+                        variants: Sequence[str] = (BASELINE_VARIANT, REFERENCE_VARIANT)) -> Path:
     """LIBERO-Goal cross-task and similar-task success per training-data ratio, measured, with the
     paper's stated cross-task numbers drawn as dashed lines (reported)."""
     found = _by_variant(metrics, "generalization")
@@ -372,14 +370,14 @@ def plot_generalization(metrics: Sequence[Mapping[str, Any]], path: str | os.Pat
         for v in variants:
             blocks = (found.get(v) or {}).get("settings", {}).get(setting, {})
             rates = [rate_from_block(blocks.get(str(r)), f"generalization {v} {setting} {r}%") for r in R.GENERALIZATION_RATIOS]
-            series[f"{R.VARIANT_NAMES.get(v, v)} (measured)"] = rates + [pooled(rates)]
+            series[f"{V.label(v)} (measured)"] = rates + [pooled(rates)]
         _bars(ax, groups, series)
         if all(r is None for rates in series.values() for r in rates):
             ax.text(0.5, 0.5, f"{DASH} not measured", transform=ax.transAxes, ha="center", fontsize=10)
         if setting == "cross_task":
             for v, val in R.GENERALIZATION["cross_task_push"].items():
-                ax.axhline(val, ls="--", lw=1, color="k" if v == "lada" else "grey",
-                           label=f"{R.VARIANT_NAMES[v]} reported: {val:g}% (push, avg over ratios)")
+                ax.axhline(val, ls="--", lw=1, color="k" if v == REFERENCE_VARIANT else "grey",
+                           label=f"{V.label(v)} reported: {val:g}% (push, avg over ratios)")
         ax.set_title(f"LIBERO-Goal {title}")
         ax.legend(fontsize=7, loc="upper left")
     if not found:
@@ -388,7 +386,7 @@ def plot_generalization(metrics: Sequence[Mapping[str, Any]], path: str | os.Pat
 
 
 def plot_mimicgen_multitask(metrics: Sequence[Mapping[str, Any]], path: str | os.PathLike[str],
-                            variants: Sequence[str] = ("clip_rt", "lada")) -> Path:
+                            variants: Sequence[str] = (BASELINE_VARIANT, REFERENCE_VARIANT)) -> Path:
     """Single- vs multi-task success on Stack, StackThree, Threading (the paper states no numbers)."""
     found = _by_variant(metrics, "mimicgen_multitask")
     tasks = list(R.MIMICGEN_MULTITASK_TASKS)
@@ -398,7 +396,7 @@ def plot_mimicgen_multitask(metrics: Sequence[Mapping[str, Any]], path: str | os
         for mode in ("single", "multi"):
             blocks = (found.get(v) or {}).get("modes", {}).get(mode, {})
             rates = [rate_from_block(blocks.get(t), f"multitask {v} {mode} {t}") for t in tasks]
-            series[f"{R.VARIANT_NAMES.get(v, v)} {mode}-task"] = rates + [pooled(rates)]
+            series[f"{V.label(v)} {mode}-task"] = rates + [pooled(rates)]
     _bars(axes[0], tasks + ["avg"], series)
     if all(r is None for rates in series.values() for r in rates):
         axes[0].text(0.5, 0.5, f"{DASH} not measured", transform=axes[0].transAxes, ha="center", fontsize=10)

@@ -78,5 +78,4 @@ GENERALIZATION_RATIOS = (0, 20, 50, 100)
 MIMICGEN_MULTITASK: dict[str, dict[str, float]] = {}
 MIMICGEN_MULTITASK_TASKS = ("Stack", "StackThree", "Threading")
 
-# Our variant ids -> the paper's row names.
-VARIANT_NAMES = {"lada": "LaDA", "no_scl": "w/o SCL", "no_aw": "w/o AW", "clip_rt": "CLIP-RT*"}
+# Our variant ids' row names (Variant.label) are the registry's: lada.variants.

@@ -34,10 +34,11 @@ from prefect.exceptions import MissingContextError
 from prefect.futures import wait
 from prefect.task_runners import ProcessPoolTaskRunner
 
+from lada.variants import VARIANT_NAMES
 from pipeline.dvcfile import Stage, load_stages, repro_under_parent, run_dvc, stale_stages, tail, tool_env, upstream
 from pipeline.params import load_params
 
-DEFAULT_VARIANTS = ["lada", "no_scl", "no_aw", "clip_rt"]
+DEFAULT_VARIANTS = list(VARIANT_NAMES)          # the registry's (lada.variants)
 DEFAULT_BENCHMARKS = ["libero", "mimicgen"]
 EVAL_RETRIES = 2                 # a crashed eval shard is retried; the evaluator resumes from its saved shards
 
@@ -48,9 +49,9 @@ _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
 def check_names(variants: list[str], benchmarks: list[str], params: dict[str, Any]) -> None:
     """Every variant is one of the four of the study, every benchmark a key of params
     ``finetune.benchmarks`` (else one of the defaults) and a plain name; ``ValueError`` otherwise."""
-    bad = [v for v in variants if v not in DEFAULT_VARIANTS]
+    bad = [v for v in variants if v not in VARIANT_NAMES]
     if bad:
-        raise ValueError(f"unknown variant(s) {bad}; known: {DEFAULT_VARIANTS}")
+        raise ValueError(f"unknown variant(s) {bad}; known: {list(VARIANT_NAMES)}")
     known = sorted(((params.get("finetune") or {}).get("benchmarks") or {})) or DEFAULT_BENCHMARKS
     bad = [b for b in benchmarks if b not in known or not _NAME.match(str(b))]
     if bad:

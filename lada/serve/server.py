@@ -66,14 +66,15 @@ def _one_line(text: str, limit: int = 300) -> str:
     return line if len(line) <= limit else line[: limit - 3] + "..."
 
 
-def _guess_names(checkpoint: Path, is_clip_rt: bool) -> tuple[str, str]:
-    """(variant, benchmark) from the run folder ``models/finetune/<variant>-<benchmark>/``."""
-    from lada.train.config import VARIANTS
-    variant, benchmark = ("clip_rt" if is_clip_rt else "lada"), "unknown"
+def _guess_names(checkpoint: Path, policy_cls: type) -> tuple[str, str]:
+    """(variant, benchmark) from the run folder ``models/finetune/<variant>-<benchmark>/``; else the
+    first registered variant that ``policy_cls`` serves (lada.variants) and "unknown"."""
+    from lada.variants import VARIANT_NAMES, variant_for_policy
+    variant, benchmark = variant_for_policy(policy_cls).name, "unknown"
     name = checkpoint.resolve().parent.name
     if name == "checkpoints":
         name = checkpoint.resolve().parent.parent.name
-    for v in sorted(VARIANTS, key=len, reverse=True):
+    for v in sorted(VARIANT_NAMES, key=len, reverse=True):
         for b in ("libero", "mimicgen"):
             if name == f"{v}-{b}":
                 return v, b
@@ -96,7 +97,7 @@ def policy_metadata(checkpoint: str | Path, served: ServedPolicy, variant: str |
     """What the server sends on connect: enough for a robot client to check it talks to the right
     checkpoint and to convert the actions it gets."""
     checkpoint = Path(checkpoint)
-    gv, gb = _guess_names(checkpoint, served.is_clip_rt)
+    gv, gb = _guess_names(checkpoint, type(served.policy))
     variant, benchmark = variant or gv, benchmark or gb
     space = served.policy.action_space
     return {

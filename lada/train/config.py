@@ -14,8 +14,10 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
-VARIANTS = ("lada", "no_scl", "no_aw", "clip_rt")
-FINETUNE_OBJECTIVES = ("l1", "clip_rt")
+from lada import variants as _variants
+
+VARIANTS = _variants.VARIANT_NAMES                               # the registry's (lada.variants)
+FINETUNE_OBJECTIVES = tuple(_variants.FINETUNE_OBJECTIVES)       # ("l1", "clip_rt")
 NORMALIZATIONS = ("q01_q99", "mean_std")
 
 

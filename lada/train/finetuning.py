@@ -27,6 +27,7 @@ from lada.train.data import BatchStream, check_splits, collate, eval_batches, is
 from lada.train.loop import Job, LogFn, run, seed_everything
 from lada.train.normalize import ActionNormalizer, compute_stats, merge_stats, read_stats
 from lada.train.objectives import FinetuneObjective, motion_class_targets
+from lada.variants import checkpoint_family
 
 # the canonical action's dimensions (lada.actions): end-effector delta position, delta rotation, gripper
 ACTION_DIMS = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
@@ -99,16 +100,17 @@ def evaluate(objective: FinetuneObjective, data: Any, cfg: FinetuneConfig, norm:
     was_training = objective.training
     objective.eval()
     dev = next(objective.parameters()).device
-    motion = objective.objective == "clip_rt"
+    fam = objective.family
+    coll = functools.partial(_collate, norm=norm, motion="motion_class" in fam.batch_extras)
     mean_norm = torch.as_tensor(norm.normalize(np.asarray(norm.stats["mean"], dtype=np.float32)))   # (7,)
     sums = torch.zeros(4, dtype=torch.float64)      # |err| model, |err| mean action, entries, gripper hits
     dims = torch.zeros(2, 7, dtype=torch.float64)   # the same two error sums per action dimension
     crop = cfg.augment.crop_scale if cfg.augment.enabled else 1.0
-    class_text = objective.model.encode_descriptions(objective.phrases) if motion else None
-    for batch in eval_batches(data, batch_size, cfg.eval_batches, functools.partial(_collate, norm=norm, motion=motion)):
+    class_text = objective.model.encode_descriptions(objective.phrases) if fam.motion_classes else None
+    for batch in eval_batches(data, batch_size, cfg.eval_batches, coll):
         A = at_least_fp32(objective.embed(center_crop(batch["image"], crop).to(dev), batch["instruction"]))
         target, mask = batch["target"], batch["mask"]
-        if motion:
+        if fam.motion_classes:
             from lada.baselines.clip_rt import decode
             cls = objective.clip_rt.predict(A, class_text).cpu().numpy()
             pred = torch.as_tensor(norm.normalize(decode(cls, batch["prev_gripper"].numpy())))[:, None]
@@ -132,7 +134,7 @@ def evaluate(objective: FinetuneObjective, data: Any, cfg: FinetuneConfig, norm:
     return {"l1": float(sums[0] / sums[2]), "l1_mean_action": float(sums[1] / sums[2]),
             "l1_ratio": float(sums[0] / sums[1].clamp_min(1e-12)), "per_dim": per_dim,
             "gripper_accuracy": float(sums[3] * 7 / sums[2]), "entries": int(sums[2]),
-            "chunk_positions": 1 if motion else cfg.model.chunk}
+            "chunk_positions": 1 if fam.motion_classes else cfg.model.chunk}
 
 
 def finetune(cfg: FinetuneConfig, out_dir: str | Path, log_fn: LogFn | None = None, resume: bool | str = False,
@@ -160,7 +162,8 @@ def finetune(cfg: FinetuneConfig, out_dir: str | Path, log_fn: LogFn | None = No
         if missing or unexpected:
             raise ValueError(f"{cfg.pretrained}: weights do not fit the model (missing {missing[:5]}, unexpected {unexpected[:5]})")
     objective = FinetuneObjective(model, cfg.objective).to(info.device)
-    if pre is not None and cfg.objective == "clip_rt" and pre.get("variant") == "clip_rt":
+    # CLIP-RT*'s learnt sigmoid scale and bias carry over from a CLIP-RT* pretraining
+    if pre is not None and objective.family.motion_classes and checkpoint_family(pre) is objective.family:
         objective.clip_rt.load_state_dict({k[len("clip_rt."):]: v for k, v in pre["objective"].items()
                                            if k.startswith("clip_rt.")})
     if train_data is None:
@@ -172,10 +175,9 @@ def finetune(cfg: FinetuneConfig, out_dir: str | Path, log_fn: LogFn | None = No
         action_stats = (merge_stats(read_stats(p) for p in cfg.sources.values()) if cfg.sources
                         else _stats_from_data(train_data))
     norm = ActionNormalizer(action_stats, cfg.normalization)
-    motion = cfg.objective == "clip_rt"
-    coll = functools.partial(_collate, norm=norm, motion=motion)
+    coll = functools.partial(_collate, norm=norm, motion="motion_class" in objective.family.batch_extras)
     stream = BatchStream(train_data, cfg.batch_size, info.rank, info.world_size, cfg.seed, cfg.num_workers, coll)
-    term = "L_CL" if motion else "L1"
+    term = objective.family.finetune_term
 
     def forward(m: nn.Module, batch: dict, images: torch.Tensor) -> dict[str, torch.Tensor]:
         return m(images, batch)

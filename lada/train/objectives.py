@@ -13,7 +13,9 @@ batch, which :class:`LossWeighting` keeps outside autograd. Contrastive terms ar
 the global batch: embeddings are all-gathered with gradients and every rank evaluates the same
 (N, N) loss, which with DDP's gradient averaging reproduces the single-process gradient exactly.
 Parameters a variant never uses are frozen (DDP requires every trainable parameter to get a
-gradient, and the "gradients reach every trainable parameter" test checks it).
+gradient, and the "gradients reach every trainable parameter" test checks it). What differs between
+variants (targets, weighting, embedding, prompt, frozen parameters) is read from
+:mod:`lada.variants`, never decided by comparing names here.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import torch.nn as nn
 
 from lada.losses import at_least_fp32
 from lada.train import distributed as D
+from lada.variants import get_family, get_variant
 
 PRIMITIVES = ("translation", "rotation", "gripper")
 
@@ -42,35 +45,29 @@ class PretrainObjective(nn.Module):
     def __init__(self, model: nn.Module, cfg: Any) -> None:
         super().__init__()
         self.model, self.variant = model, cfg.variant
+        self.variant_spec = get_variant(cfg.variant)
+        self.family = self.variant_spec.family
         self.temperature, self.lam = float(cfg.temperature), float(cfg.lam)
         self.soft_weights = tuple(float(w) for w in cfg.soft_weights)
-        if cfg.variant == "clip_rt":
+        if self.family.motion_classes:
             from lada.baselines.clip_rt import PHRASES, ClipRtObjective
             self.clip_rt = ClipRtObjective()
             self.phrases = list(PHRASES)
-            # CLIP-RT*'s context is normalize(v) + normalize(l): no FiLM, adapter or heads
-            _freeze(model, ("action_head.", "heads.", "film.", "adapter.", "clip.logit_scale", "clip.logit_bias"))
-        else:
-            _freeze(model, ("action_head.", "clip.logit_scale", "clip.logit_bias"))
+        _freeze(model, self.family.pretrain_frozen)
 
     def targets(self, t: torch.Tensor, r: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
-        """(N,) primitive ids ×3 -> (N, N) contrastive targets: hard for no_scl, else soft S."""
-        from lada.soft_labels import hard_label_matrix, soft_label_matrix
-        return hard_label_matrix(t, r, g) if self.variant == "no_scl" else soft_label_matrix(t, r, g, weights=self.soft_weights)
+        """(N,) primitive ids ×3 -> (N, N) contrastive targets: the variant's (soft S, or hard for no_scl)."""
+        return self.variant_spec.targets(t, r, g, self.soft_weights)
 
     def embed(self, images: torch.Tensor, instructions: list[str]) -> torch.Tensor:
         """(n, H, W, 3) uint8, n strings -> (n, E): A for the LaDA variants, the CLIP-RT* context."""
-        m = self.model
-        if self.variant == "clip_rt":
-            from lada.baselines.clip_rt import context, prompted
-            return context(m.encode_image(m.preprocess(images)), m.encode_text(m.tokenize(prompted(instructions))))
-        return m.action_embedding(m.preprocess(images), m.tokenize(instructions))
+        return self.family.embed(self.model, images, instructions)
 
     def forward(self, images: torch.Tensor, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
         from lada.losses import dual_path_contrastive, imitation_loss, target_entropy_rows
         dev = images.device
         A = self.embed(images, batch["instruction"])
-        if self.variant == "clip_rt":
+        if self.family.motion_classes:
             class_text = self.model.encode_descriptions(self.phrases)           # (50, E)
             return {"L_CL": self.clip_rt(A, class_text, batch["motion_class"].to(dev))}
         ids = {n: batch[n].to(dev).long() for n in PRIMITIVES}
@@ -90,13 +87,14 @@ class LossWeighting:
     def __init__(self, cfg: Any) -> None:
         from lada.losses import AdaptiveWeights
         self.variant = cfg.variant
+        self.variant_spec = get_variant(cfg.variant)
         self.fixed = tuple(float(w) for w in cfg.fixed_weights)
         self.aw = AdaptiveWeights(cfg.aw_window)
 
     def __call__(self, l_il: float, l_cl: float) -> tuple[float, float]:
-        if self.variant == "clip_rt":
+        if self.variant_spec.family.motion_classes:        # CLIP-RT*: its own loss only
             return 0.0, 1.0
-        if self.variant == "no_aw":
+        if not self.variant_spec.adaptive_weights:
             return self.fixed
         return self.aw.update(l_il, l_cl)
 
@@ -114,25 +112,20 @@ class FinetuneObjective(nn.Module):
     def __init__(self, model: nn.Module, objective: str) -> None:
         super().__init__()
         self.model, self.objective = model, objective
-        if objective == "clip_rt":
+        self.family = get_family(objective)
+        if self.family.motion_classes:
             from lada.baselines.clip_rt import PHRASES, ClipRtObjective
             self.clip_rt = ClipRtObjective()
             self.phrases = list(PHRASES)
-            _freeze(model, ("action_head.", "heads.", "film.", "adapter.", "clip.logit_scale", "clip.logit_bias"))
-        else:
-            _freeze(model, ("heads.", "clip.logit_scale", "clip.logit_bias"))
+        _freeze(model, self.family.finetune_frozen)
 
     def embed(self, images: torch.Tensor, instructions: list[str]) -> torch.Tensor:
-        m = self.model
-        if self.objective == "clip_rt":
-            from lada.baselines.clip_rt import context, prompted
-            return context(m.encode_image(m.preprocess(images)), m.encode_text(m.tokenize(prompted(instructions))))
-        return m.action_embedding(m.preprocess(images), m.tokenize(instructions))
+        return self.family.embed(self.model, images, instructions)
 
     def forward(self, images: torch.Tensor, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
         dev = images.device
         A = self.embed(images, batch["instruction"])
-        if self.objective == "clip_rt":
+        if self.family.motion_classes:
             class_text = self.model.encode_descriptions(self.phrases)
             return {"L_CL": self.clip_rt(A, class_text, batch["motion_class"].to(dev))}
         pred = at_least_fp32(self.model.predict_actions(A))                     # (n, K, 7)

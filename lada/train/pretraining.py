@@ -36,6 +36,7 @@ from lada.train.config import PretrainConfig
 from lada.train.data import BatchStream, check_splits, collate, eval_batches
 from lada.train.loop import Job, LogFn, run, seed_everything
 from lada.train.objectives import PRIMITIVES, LossWeighting, PretrainObjective, motion_class_targets
+from lada.variants import get_variant
 
 
 def _collate(items: list[dict[str, Any]], motion: bool) -> dict[str, Any]:
@@ -71,10 +72,10 @@ def evaluate(objective: PretrainObjective, data: Any, cfg: PretrainConfig, batch
     contrastive = torch.zeros(6, dtype=torch.float64)  # per-row sums (loss, entropy, ln N) of L_a, L_m
     crop = cfg.augment.crop_scale if cfg.augment.enabled else 1.0
     class_text = None
-    if objective.variant == "clip_rt":
+    if objective.family.motion_classes:
         class_text = model.encode_descriptions(objective.phrases)
-    for batch in eval_batches(data, batch_size, cfg.eval_batches,
-                              functools.partial(_collate, motion=objective.variant == "clip_rt")):
+    coll = functools.partial(_collate, motion="motion_class" in objective.family.batch_extras)
+    for batch in eval_batches(data, batch_size, cfg.eval_batches, coll):
         A = at_least_fp32(objective.embed(center_crop(batch["image"], crop).to(dev), batch["instruction"]))
         y = {n: batch[n].long() for n in PRIMITIVES}
         if class_text is None:
@@ -163,15 +164,15 @@ def pretrain(cfg: PretrainConfig, out_dir: str | Path, log_fn: LogFn | None = No
     seed_everything(cfg.seed, cfg.deterministic)
     spec = cfg.spec()
     model = LadaModel(cfg.model, spec)
-    objective = PretrainObjective(model, cfg).to(info.device)
+    objective = get_variant(cfg.variant).objective(model, cfg).to(info.device)
     if train_data is None:
         train_data, heldout_data = build_datasets(cfg, model.image_size, info)
         check_splits(cfg, train_data, heldout_data, "pretrain")
     if heldout_data is None:
         raise ValueError("pretrain: heldout_data is required when train_data is given")
-    motion = cfg.variant == "clip_rt"
+    family = objective.family
     stream = BatchStream(train_data, cfg.batch_size, info.rank, info.world_size, cfg.seed, cfg.num_workers,
-                         functools.partial(_collate, motion=motion))
+                         functools.partial(_collate, motion="motion_class" in family.batch_extras))
     weighting = LossWeighting(cfg)
 
     def forward(m: nn.Module, batch: dict, images: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -179,7 +180,7 @@ def pretrain(cfg: PretrainConfig, out_dir: str | Path, log_fn: LogFn | None = No
 
     def weigh(v: dict[str, float]) -> tuple[dict[str, float], dict[str, float]]:
         w_il, w_cl = weighting(v.get("L_IL", 0.0), v["L_CL"])
-        weights = {"L_CL": w_cl} if motion else {"L_CL": w_cl, "L_IL": w_il}
+        weights = {"L_CL": w_cl} if family.motion_classes else {"L_CL": w_cl, "L_IL": w_il}
         logs = {"w_IL": w_il, "w_CL": w_cl}
         if "H_S" in v:               # the training batch's learnable part of each path (see evaluate)
             logs.update({"L_a_excess": v["L_a"] - v["H_S"], "L_m_excess": v["L_m"] - v["H_S"],

@@ -182,6 +182,7 @@ def finetune(
 def _finetune_config(p: dict[str, Any], params_path: Path, variant: str, benchmark: str,
                      pretrained: Optional[Path]) -> Any:
     from lada.train import FinetuneConfig
+    from lada.variants import finetune_objective
     section = dict(p.get("finetune") or {})
     bench = dict((section.pop("benchmarks", None) or {})[benchmark] or {})
     model = dict(p.get("model") or {})
@@ -193,7 +194,7 @@ def _finetune_config(p: dict[str, Any], params_path: Path, variant: str, benchma
     with _config_errors(params_path, "finetune", (f"finetune.benchmarks.{benchmark}", bench)):
         return FinetuneConfig.from_dict({**section, **bench, **_seed(p), "model": model,
                                          "primitives": p.get("primitives") or {}, "pretrained": ckpt,
-                                         "objective": "clip_rt" if variant == "clip_rt" else "l1"})
+                                         "objective": finetune_objective(variant)})
 
 
 def _finetune_one(p: dict[str, Any], cfg: Any, name: str, out: Optional[Path], metrics: Optional[Path],

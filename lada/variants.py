@@ -1,0 +1,198 @@
+"""The registry of the study's variants: the one place that names them and says how they differ.
+
+Four variants (``PretrainConfig.variant``, the ``<variant>`` of every run folder and DVC stage):
+
+* ``lada``    the full method: soft contrastive labels S, adaptive loss weights (paper §3.3)
+* ``no_scl``  "w/o SCL": hard targets (1 only where all three primitives match)
+* ``no_aw``   "w/o AW": fixed loss weights (``PretrainConfig.fixed_weights``)
+* ``clip_rt`` "CLIP-RT*": the baseline, with its own objective (sigmoid BCE of the context against
+  the 50 language motions), its published prompt and its own policy class
+
+The three LaDA variants share one :class:`Family` (embedding, fine-tuning objective, policy class,
+freeze rules); CLIP-RT* is a family of its own. Code elsewhere asks a :class:`Variant` or
+:class:`Family` for a fact (``get_variant(name).soft_labels``, ``family.policy_class()``) instead of
+comparing names; ``tests/test_variants.py`` scans the code base for comparisons against a variant
+name outside this module. Display labels (``Variant.label``) are the paper's row names.
+
+Nothing heavy is imported here (``lada.train.config`` reads :data:`VARIANT_NAMES`): torch and the
+CLIP-RT* module are imported when a method needs them; the objective and policy classes, whose
+modules import this one, are named by ``"module:Class"`` and resolved on use.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping
+
+
+def _bare(instructions: list[str]) -> list[str]:
+    """LaDA encodes the instruction as given (the paper's L_t)."""
+    return list(instructions)
+
+
+def _clip_rt_prompt(instructions: list[str]) -> list[str]:
+    from lada.baselines.clip_rt import prompted
+    return prompted(instructions)
+
+
+def _action_embedding(model: Any, images: Any, texts: list[str]) -> Any:
+    """LaDA's action embedding A: the instruction-conditioned (FiLM) image features through the adapter."""
+    return model.action_embedding(model.preprocess(images), model.tokenize(texts))
+
+
+def _clip_rt_context(model: Any, images: Any, texts: list[str]) -> Any:
+    """CLIP-RT*'s context ``normalize(v) + normalize(l)``: no FiLM, adapter or heads."""
+    from lada.baselines.clip_rt import context
+    return context(model.encode_image(model.preprocess(images)), model.encode_text(model.tokenize(texts)))
+
+
+def _import(path: str) -> Any:
+    module, _, name = path.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+_LOGIT = ("clip.logit_scale", "clip.logit_bias")      # CLIP's own contrastive scale: never trained
+# the classes the registry names live in modules that import it: referred to by "module:Class"
+PRETRAIN_OBJECTIVE = "lada.train.objectives:PretrainObjective"
+
+
+@dataclass(frozen=True)
+class Family:
+    """What a variant's model is trained and queried with, in pretraining, fine-tuning, evaluation
+    and serving: LaDA's (the full method and its two ablations) or CLIP-RT*'s."""
+
+    name: str
+    finetune_objective: str             # FinetuneConfig.objective; a fine-tuning checkpoint's "objective_name"
+    motion_classes: bool                # trains / predicts CLIP-RT*'s 50 motion classes (sigmoid BCE): no L_IL, no L1 head
+    prompt: Callable[[list[str]], list[str]]                # instructions -> the texts the text tower encodes
+    embedding: Callable[[Any, Any, list[str]], Any]         # (model, uint8 images, texts) -> (n, E)
+    policy: str                         # "module:Class" of the evaluation / serving policy
+    pretrain_frozen: tuple[str, ...]    # parameter-name prefixes of the model that pretraining freezes
+    finetune_frozen: tuple[str, ...]    # ... and that fine-tuning freezes
+
+    @property
+    def batch_extras(self) -> tuple[str, ...]:
+        """Batch keys the collate function must add beyond the dataset's items (from the items'
+        ``prev_gripper``): CLIP-RT*'s class id of each sample's action."""
+        return ("motion_class",) if self.motion_classes else ()
+
+    @property
+    def finetune_term(self) -> str:
+        """The loss term fine-tuning minimises."""
+        return "L_CL" if self.motion_classes else "L1"
+
+    def embed(self, model: Any, images: Any, instructions: list[str]) -> Any:
+        """(n, H, W, 3) uint8 images, n instructions -> (n, E): A for LaDA, the context for CLIP-RT*."""
+        return self.embedding(model, images, self.prompt(instructions))
+
+    def policy_class(self) -> type:
+        return _import(self.policy)
+
+
+LADA_FAMILY = Family(
+    name="lada", finetune_objective="l1", motion_classes=False, prompt=_bare, embedding=_action_embedding,
+    policy="lada.policy:LadaPolicy",
+    pretrain_frozen=("action_head.", *_LOGIT),       # pretraining never trains the action head
+    finetune_frozen=("heads.", *_LOGIT))             # fine-tuning never trains the primitive heads
+CLIP_RT_FAMILY = Family(
+    name="clip_rt", finetune_objective="clip_rt", motion_classes=True, prompt=_clip_rt_prompt,
+    embedding=_clip_rt_context, policy="lada.policy:ClipRtPolicy",
+    pretrain_frozen=("action_head.", "heads.", "film.", "adapter.", *_LOGIT),
+    finetune_frozen=("action_head.", "heads.", "film.", "adapter.", *_LOGIT))
+
+# FinetuneConfig.objective -> its family, in the order configs list them
+FINETUNE_OBJECTIVES: dict[str, Family] = {f.finetune_objective: f for f in (LADA_FAMILY, CLIP_RT_FAMILY)}
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One variant of the study: its family and, for LaDA's, which of the method's parts it keeps."""
+
+    name: str
+    label: str                          # the paper's row name ("LaDA", "w/o SCL", ...)
+    family: Family
+    soft_labels: bool                   # contrastive targets: soft S (True) or hard (False; CLIP-RT*: its own)
+    adaptive_weights: bool              # (w_IL, w_CL) from AdaptiveWeights, else fixed (CLIP-RT*: L_CL only)
+    ablates: str | None = None          # the part of LaDA this ablation removes (Table 3's rows)
+
+    def targets(self, t: Any, r: Any, g: Any, soft_weights: tuple[float, float, float]) -> Any:
+        """(N,) primitive ids ×3 -> (N, N) contrastive targets: soft S, or hard."""
+        from lada.soft_labels import hard_label_matrix, soft_label_matrix
+        return soft_label_matrix(t, r, g, weights=soft_weights) if self.soft_labels else hard_label_matrix(t, r, g)
+
+    def objective(self, model: Any, cfg: Any) -> Any:
+        """The pretraining objective (an ``nn.Module`` wrapping ``model``) for a config of this
+        variant; it reads the variant's facts back from this registry."""
+        if cfg.variant != self.name:
+            raise ValueError(f"config is for variant {cfg.variant!r}, not {self.name!r}")
+        return _import(PRETRAIN_OBJECTIVE)(model, cfg)
+
+
+VARIANTS: dict[str, Variant] = {v.name: v for v in (
+    Variant("lada", "LaDA", LADA_FAMILY, soft_labels=True, adaptive_weights=True),
+    Variant("no_scl", "w/o SCL", LADA_FAMILY, soft_labels=False, adaptive_weights=True,
+            ablates="soft contrastive labels"),
+    Variant("no_aw", "w/o AW", LADA_FAMILY, soft_labels=True, adaptive_weights=False,
+            ablates="adaptive weights"),
+    Variant("clip_rt", "CLIP-RT*", CLIP_RT_FAMILY, soft_labels=False, adaptive_weights=False),
+)}
+VARIANT_NAMES: tuple[str, ...] = tuple(VARIANTS)        # the one list of the study's variants
+
+REFERENCE_VARIANT = "lada"          # the full method: the reference of the paired differences
+BASELINE_VARIANT = "clip_rt"        # the baseline the generalization studies compare it with
+# Table 3's rows in the paper's order: each ablation, then the full method
+ABLATION_VARIANTS: tuple[str, ...] = (*(n for n, v in VARIANTS.items() if v.ablates), REFERENCE_VARIANT)
+
+
+def get_variant(name: str) -> Variant:
+    """The registered variant ``name``; ``ValueError`` naming the known ones otherwise."""
+    try:
+        return VARIANTS[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown variant {name!r}; known: {', '.join(VARIANT_NAMES)}") from None
+
+
+def get_family(objective: str) -> Family:
+    """The family of a fine-tuning objective name (``FinetuneConfig.objective``)."""
+    try:
+        return FINETUNE_OBJECTIVES[objective]
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown fine-tuning objective {objective!r}; known: "
+                         f"{', '.join(FINETUNE_OBJECTIVES)}") from None
+
+
+def label(name: str) -> str:
+    """A variant's display label; any other name (a row of unknown origin) as it is."""
+    v = VARIANTS.get(name)
+    return v.label if v is not None else name
+
+
+def finetune_objective(name: str) -> str:
+    """The ``FinetuneConfig.objective`` a fine-tune after pretraining variant ``name`` uses; a name
+    that is no variant (``scratch``: no pretraining) fine-tunes with LaDA's L1."""
+    v = VARIANTS.get(name)
+    return (v.family if v is not None else LADA_FAMILY).finetune_objective
+
+
+def trained_name(ck: Mapping[str, Any]) -> Any:
+    """What a checkpoint says it was trained as: a fine-tuning checkpoint's ``objective_name``, a
+    pretraining checkpoint's ``variant`` (None where it says nothing)."""
+    return ck.get("objective_name") if ck["kind"] == "finetune" else ck.get("variant")
+
+
+def checkpoint_family(ck: Mapping[str, Any]) -> Family | None:
+    """The family a checkpoint was trained with (see :func:`trained_name`); None if unknown."""
+    name = trained_name(ck)
+    if ck["kind"] == "finetune":
+        return FINETUNE_OBJECTIVES.get(name) if isinstance(name, str) else None
+    v = VARIANTS.get(name) if isinstance(name, str) else None
+    return v.family if v is not None else None
+
+
+def variant_for_policy(policy_cls: type) -> Variant:
+    """The first registered variant served by ``policy_cls`` (LadaPolicy: lada; ClipRtPolicy: clip_rt)."""
+    for v in VARIANTS.values():
+        if issubclass(policy_cls, v.family.policy_class()):
+            return v
+    raise ValueError(f"no variant is served by {policy_cls.__name__}")
