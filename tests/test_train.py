@@ -269,6 +269,17 @@ def test_stages_train_from_frames_directories(tmp_path):
     assert torch.equal(ck["model"]["clip.token_embedding.weight"], pre["model"]["clip.token_embedding.weight"])
     assert not torch.equal(ck["model"]["action_norm.running_mean"], pre["model"]["action_norm.running_mean"])
     assert ck["config"]["augment"]["enabled"] is False
+    # both checkpoints are MLflow models of their runs (external: the bytes stay in models/)
+    import os
+
+    from mlflow import MlflowClient
+    from pipeline.tracking import _experiment_id
+    uri = os.environ["MLFLOW_TRACKING_URI"]
+    found = {m.name: m for m in MlflowClient(uri).search_logged_models([_experiment_id(uri)])}
+    model = found["finetune-no_aw-fix"]
+    assert model.tags["lada.checkpoint"] == str(tmp_path / "ft" / "model.pt")
+    assert model.params["model.chunk"] == "3" and "pretrain-no_aw" in found
+    assert {m.key for m in model.metrics} >= {"l1", "l1_mean_action"}
     # resuming the finished run with the same params is a no-op that re-evaluates
     stage.finetune(variant="no_aw", benchmark="fix", params=tmp_path / "params.yaml", pretrained=tmp_path / "pre" / "model.pt",
                    out=tmp_path / "ft", metrics=tmp_path / "m" / "ft2.json", curves=None, resume=True, log_every=1)

@@ -144,6 +144,8 @@ def pretrain(
                      resume=mode)
         if tr is not None:
             tr.log_metrics_json(metrics, result)
+            tr.log_checkpoint(out / "model.pt", f"pretrain-{variant}", result.get("heldout"), cfg.to_dict(),
+                              model_type="lada-pretrain", load=f"lada finetune --pretrained {out / 'model.pt'}")
 
 
 def finetune(
@@ -206,6 +208,8 @@ def _finetune_one(p: dict[str, Any], cfg: Any, name: str, out: Optional[Path], m
                      resume=resume)
         if tr is not None:
             tr.log_metrics_json(metrics, result)
+            tr.log_checkpoint(out / "model.pt", f"finetune-{name}", result.get("heldout"), cfg.to_dict(),
+                              model_type="lada-finetune")
 
 
 COMMANDS = {"pretrain": pretrain, "finetune": finetune}
