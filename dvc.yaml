@@ -1,6 +1,9 @@
 # The study as a DAG. Every stage is `lada <stage>` (pipeline/stages/), a pure function of its
 # params and deps writing the outs declared here. `dvc repro` (or `lada repro`, which groups the
 # stage runs under one MLflow parent run) regenerates every table and figure in reports/.
+# A list or stage body that several stages share is written once, as a YAML anchor (&x, *x, and
+# `<<: *x` to merge a body and override its keys): DVC's `${...}` cannot stand for a whole deps
+# list or append to one (a list only feeds foreach/matrix), so templating alone cannot share one.
 stages:
   demos:                                   # scripted-expert demonstrations, recorded then rendered
     foreach: ${demos.corpora}
@@ -106,7 +109,7 @@ stages:
     foreach: ${finetune_runs}              # <variant>-<benchmark>: params finetune_runs
     do:
       cmd: lada finetune --variant ${item.variant} --benchmark ${item.benchmark} --resume-auto
-      deps:
+      deps: &finetune_deps                 # finetune_study's too
         - models/pretrain/${item.variant}
         - data/labelled
         - lada/train
@@ -146,106 +149,99 @@ stages:
             x: step
 
   finetune_study:                          # the studies' fine-tunes: one process per variant runs all seven
-    foreach: ${study_variants}             # (one MLflow run each, finetune@<variant>-<benchmark>), so the
-    do:                                    # 50-step runs do not each pay a process and MLflow start-up
-      cmd: >-
-        lada finetune --variant ${item} --resume-auto
-        --benchmark goal_r0,goal_r20,goal_r50,goal_r100,single_Stack,single_StackThree,single_Threading
-      deps:
-        - models/pretrain/${item}
-        - data/labelled
-        - lada/train
-        - lada/hashing.py
-        - lada/model.py
-        - lada/losses.py
-        - lada/soft_labels.py
-        - lada/baselines/clip_rt.py
-        - lada/primitives.py
-        - lada/data/frames.py
-        - lada/data/schema.py
-        - pipeline/stages/train.py
-      params:
-        - seed
-        - model
-        - primitives
-        - finetune.heldout_fraction
-        - finetune.batch_size
-        - finetune.steps
-        - finetune.eval_every
-        - finetune.eval_batches
-        - finetune.optim
-        - finetune.augment
-        - finetune.normalization
-        - finetune.threads
-        - finetune.freeze
-        - finetune.benchmarks.goal_r0
-        - finetune.benchmarks.goal_r20
-        - finetune.benchmarks.goal_r50
-        - finetune.benchmarks.goal_r100
-        - finetune.benchmarks.single_Stack
-        - finetune.benchmarks.single_StackThree
-        - finetune.benchmarks.single_Threading
-      outs:
-        - models/finetune/${item}-goal_r0:
-            persist: true
-        - models/finetune/${item}-goal_r20:
-            persist: true
-        - models/finetune/${item}-goal_r50:
-            persist: true
-        - models/finetune/${item}-goal_r100:
-            persist: true
-        - models/finetune/${item}-single_Stack:
-            persist: true
-        - models/finetune/${item}-single_StackThree:
-            persist: true
-        - models/finetune/${item}-single_Threading:
-            persist: true
-      metrics:
-        - reports/metrics/finetune@${item}-goal_r0.json:
-            cache: false
-        - reports/metrics/finetune@${item}-goal_r20.json:
-            cache: false
-        - reports/metrics/finetune@${item}-goal_r50.json:
-            cache: false
-        - reports/metrics/finetune@${item}-goal_r100.json:
-            cache: false
-        - reports/metrics/finetune@${item}-single_Stack.json:
-            cache: false
-        - reports/metrics/finetune@${item}-single_StackThree.json:
-            cache: false
-        - reports/metrics/finetune@${item}-single_Threading.json:
-            cache: false
-      plots:
-        - reports/curves/finetune@${item}-goal_r0.csv:
-            cache: false
-            x: step
-        - reports/curves/finetune@${item}-goal_r20.csv:
-            cache: false
-            x: step
-        - reports/curves/finetune@${item}-goal_r50.csv:
-            cache: false
-            x: step
-        - reports/curves/finetune@${item}-goal_r100.csv:
-            cache: false
-            x: step
-        - reports/curves/finetune@${item}-single_Stack.csv:
-            cache: false
-            x: step
-        - reports/curves/finetune@${item}-single_StackThree.csv:
-            cache: false
-            x: step
-        - reports/curves/finetune@${item}-single_Threading.csv:
-            cache: false
-            x: step
+    matrix:                                # (one MLflow run each, finetune@<variant>-<benchmark>), so the
+      variant: ${study_variants}           # short runs do not each pay a process and MLflow start-up.
+    # A matrix of one axis: the stage names of a foreach over study_variants (finetune_study@<variant>),
+    # with ${item.variant} as in finetune, whose deps list it shares. DVC cannot expand a params list
+    # into several entries of one stage's outs, so the seven fine-tunes are listed below.
+    cmd: >-
+      lada finetune --variant ${item.variant} --resume-auto
+      --benchmark goal_r0,goal_r20,goal_r50,goal_r100,single_Stack,single_StackThree,single_Threading
+    deps: *finetune_deps
+    params:
+      - seed
+      - model
+      - primitives
+      - finetune.heldout_fraction
+      - finetune.batch_size
+      - finetune.steps
+      - finetune.eval_every
+      - finetune.eval_batches
+      - finetune.optim
+      - finetune.augment
+      - finetune.normalization
+      - finetune.threads
+      - finetune.freeze
+      - finetune.benchmarks.goal_r0
+      - finetune.benchmarks.goal_r20
+      - finetune.benchmarks.goal_r50
+      - finetune.benchmarks.goal_r100
+      - finetune.benchmarks.single_Stack
+      - finetune.benchmarks.single_StackThree
+      - finetune.benchmarks.single_Threading
+    outs:
+      - models/finetune/${item.variant}-goal_r0:
+          persist: true
+      - models/finetune/${item.variant}-goal_r20:
+          persist: true
+      - models/finetune/${item.variant}-goal_r50:
+          persist: true
+      - models/finetune/${item.variant}-goal_r100:
+          persist: true
+      - models/finetune/${item.variant}-single_Stack:
+          persist: true
+      - models/finetune/${item.variant}-single_StackThree:
+          persist: true
+      - models/finetune/${item.variant}-single_Threading:
+          persist: true
+    metrics:
+      - reports/metrics/finetune@${item.variant}-goal_r0.json:
+          cache: false
+      - reports/metrics/finetune@${item.variant}-goal_r20.json:
+          cache: false
+      - reports/metrics/finetune@${item.variant}-goal_r50.json:
+          cache: false
+      - reports/metrics/finetune@${item.variant}-goal_r100.json:
+          cache: false
+      - reports/metrics/finetune@${item.variant}-single_Stack.json:
+          cache: false
+      - reports/metrics/finetune@${item.variant}-single_StackThree.json:
+          cache: false
+      - reports/metrics/finetune@${item.variant}-single_Threading.json:
+          cache: false
+    plots:
+      - reports/curves/finetune@${item.variant}-goal_r0.csv:
+          cache: false
+          x: step
+      - reports/curves/finetune@${item.variant}-goal_r20.csv:
+          cache: false
+          x: step
+      - reports/curves/finetune@${item.variant}-goal_r50.csv:
+          cache: false
+          x: step
+      - reports/curves/finetune@${item.variant}-goal_r100.csv:
+          cache: false
+          x: step
+      - reports/curves/finetune@${item.variant}-single_Stack.csv:
+          cache: false
+          x: step
+      - reports/curves/finetune@${item.variant}-single_StackThree.csv:
+          cache: false
+          x: step
+      - reports/curves/finetune@${item.variant}-single_Threading.csv:
+          cache: false
+          x: step
 
   eval_libero:                             # Table 1 and Table 3 rows
     foreach: ${variants}
-    do:
+    do: &eval                              # eval_mimicgen: the same stage for benchmark mimicgen
+      vars:
+        - benchmark: libero
       cmd: >-
-        lada eval --benchmark libero --variant ${item} --checkpoint models/finetune/${item}-libero/model.pt
-        --out data/eval/libero/${item}
+        lada eval --benchmark ${benchmark} --variant ${item} --checkpoint models/finetune/${item}-${benchmark}/model.pt
+        --out data/eval/${benchmark}/${item}
       deps:
-        - models/finetune/${item}-libero
+        - models/finetune/${item}-${benchmark}
         - lada/sim
         - lada/policy.py
         - lada/hashing.py
@@ -263,44 +259,19 @@ stages:
       params:
         - profile
         - render
-        - eval.libero
+        - eval.${benchmark}
       outs:
-        - data/eval/libero/${item}
+        - data/eval/${benchmark}/${item}
       metrics:
-        - reports/metrics/eval_libero@${item}.json:
+        - reports/metrics/eval_${benchmark}@${item}.json:
             cache: false
 
   eval_mimicgen:                           # Table 2 rows: params mimicgen_variants
     foreach: ${mimicgen_variants}
     do:
-      cmd: >-
-        lada eval --benchmark mimicgen --variant ${item} --checkpoint models/finetune/${item}-mimicgen/model.pt
-        --out data/eval/mimicgen/${item}
-      deps:
-        - models/finetune/${item}-mimicgen
-        - lada/sim
-        - lada/policy.py
-        - lada/hashing.py
-        - lada/stats.py
-        - lada/model.py
-        - lada/train
-        - lada/baselines/clip_rt.py
-        - lada/losses.py
-        - lada/soft_labels.py
-        - lada/primitives.py
-        - lada/actions.py
-        - lada/data/frames.py
-        - lada/data/schema.py
-        - pipeline/stages/evaluate.py
-      params:
-        - profile
-        - render
-        - eval.mimicgen
-      outs:
-        - data/eval/mimicgen/${item}
-      metrics:
-        - reports/metrics/eval_mimicgen@${item}.json:
-            cache: false
+      <<: *eval                            # eval_libero's stage (YAML merge key) with its own benchmark
+      vars:
+        - benchmark: mimicgen
 
   eval_generalization:                     # the generalization figure (LIBERO-Goal)
     foreach: ${study_variants}

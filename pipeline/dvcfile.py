@@ -1,31 +1,25 @@
-"""``dvc.yaml`` read the way DVC resolves it (``foreach``/``matrix`` expanded, ``${...}`` interpolated),
-and the few ``dvc`` invocations the flows and ``lada repro`` make (``status``, ``repro``, ``commit``).
+"""The stages of ``dvc.yaml`` as DVC itself resolves them (``foreach``/``matrix`` expanded,
+``${...}`` interpolated, ``vars`` loaded), and the few ``dvc`` invocations the flows and ``lada repro``
+make (``status``, ``repro``, ``commit``).
 
 Only what the flows need: each stage's name (``stage@item``), commands, wdir, deps, outs (with
 ``persist``) and metrics, and the DAG between stages (a stage depends on another when one of its
-deps is, or lies inside, one of the other's outs). ``tests/test_flows.py`` checks the result against
-DVC's own resolver on the same file.
+deps is, or lies inside, one of the other's outs).
 """
 
 from __future__ import annotations
 
-import itertools
 import json
 import os
-import re
 import shutil
 import subprocess
 import sys
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Iterator, Mapping
 
 import yaml
-
-from pipeline.params import deep_merge, get_key
-
-_FULL = re.compile(r"^\$\{\s*([^${}]+?)\s*\}$")
-_PART = re.compile(r"\$\{\s*([^${}]+?)\s*\}")
 
 
 @dataclass(frozen=True)
@@ -44,107 +38,71 @@ class Stage:
     metrics: list[str]
 
 
-def _lookup(ctx: Mapping[str, Any], key: str, where: str) -> Any:
+def _from_dvc(stage: Any, root: Path) -> Stage:
+    """Our view of one of DVC's ``PipelineStage`` objects (paths as dvc.yaml writes them)."""
+    from dvc.dependency.param import ParamsDependency
+    cmd = stage.cmd
+    return Stage(stage.name, [cmd] if isinstance(cmd, str) else [str(c) for c in cmd],
+                 Path(os.path.relpath(stage.wdir, root)).as_posix(),
+                 [str(d.def_path) for d in stage.deps if not isinstance(d, ParamsDependency)],
+                 [Out(str(o.def_path), bool(o.persist)) for o in stage.outs],
+                 [str(o.def_path) for o in stage.outs if o.metric])
+
+
+def _dvc_stages(root: Path, dvcfile: Path, where: Path, config: dict[str, Any] | None = None) -> dict[str, Stage]:
+    from dvc.exceptions import DvcException
+    from dvc.repo import Repo
     try:
-        return get_key(ctx, key.strip())
-    except KeyError:
-        raise KeyError(f"dvc.yaml stage {where}: cannot resolve ${{{key}}}") from None
+        with Repo(str(root), config=config) as repo:
+            return {s.name: _from_dvc(s, dvcfile.parent) for s in repo.stage.load_file(str(dvcfile))}
+    except DvcException as e:
+        raise ValueError(f"DVC cannot resolve {where}: {e}") from e
 
 
-def interpolate(value: Any, ctx: Mapping[str, Any], where: str) -> Any:
-    """``"${a.b}"`` alone keeps the value's type (lists for foreach); inside a string it is str()-ed
-    (booleans as ``true``/``false``, like DVC)."""
-    if isinstance(value, str):
-        m = _FULL.match(value)
-        if m:
-            return _lookup(ctx, m.group(1), where)
-
-        def sub(mm: re.Match[str]) -> str:
-            v = _lookup(ctx, mm.group(1), where)
-            if isinstance(v, (dict, list)):
-                raise ValueError(f"dvc.yaml stage {where}: ${{{mm.group(1)}}} is a {type(v).__name__}, "
-                                 "cannot embed it in a string")
-            return str(v).lower() if isinstance(v, bool) else str(v)
-        return _PART.sub(sub, value)
-    if isinstance(value, list):
-        return [interpolate(v, ctx, where) for v in value]
-    if isinstance(value, dict):
-        return {interpolate(k, ctx, where): interpolate(v, ctx, where) for k, v in value.items()}
-    return value
+def _vars_files(doc: Mapping[str, Any]) -> Iterator[Path]:
+    """The files that dvc.yaml's ``vars`` (top-level and per stage) load, relative to its folder."""
+    def files(entries: Any, wdir: str = ".") -> Iterator[Path]:
+        for v in entries or []:
+            if isinstance(v, str):                 # "file.yaml" or "file.yaml:key1,key2"
+                yield Path(wdir, v.partition(":")[0])
+    yield from files(doc.get("vars"))
+    for body in (doc.get("stages") or {}).values():
+        for d in (body, body.get("do") or {}):
+            yield from files(d.get("vars"), str(d.get("wdir") or body.get("wdir") or "."))
 
 
-def _entries(items: list[Any]) -> list[tuple[str, dict[str, Any]]]:
-    """``[ "a", {"b": {"persist": true}} ] -> [("a", {}), ("b", {"persist": True})]``."""
-    out = []
-    for it in items or []:
-        if isinstance(it, str):
-            out.append((it, {}))
-        elif isinstance(it, dict) and len(it) == 1:
-            (k, v), = it.items()
-            out.append((str(k), dict(v or {})))
-        else:
-            raise ValueError(f"dvc.yaml: cannot read output/dependency entry {it!r}")
-    return out
+def load_stages(path: str | Path, params: Mapping[str, Any] | None = None) -> dict[str, Stage]:
+    """All stages of the dvc.yaml at ``path`` keyed by their DVC names, read from DVC's own index.
 
-
-def _stage(name: str, body: Mapping[str, Any]) -> Stage:
-    if "cmd" not in body:
-        raise ValueError(f"dvc.yaml stage {name} has no cmd")
-    cmd = body["cmd"]
-    cmds = [str(c) for c in cmd] if isinstance(cmd, list) else [str(cmd)]
-    outs: list[Out] = []
-    metrics: list[str] = []
-    for section in ("outs", "metrics", "plots"):
-        for path, opts in _entries(body.get(section, [])):
-            outs.append(Out(path, bool(opts.get("persist", False))))
-            if section == "metrics":
-                metrics.append(path)
-    deps = [p for p, _ in _entries(body.get("deps", []))]
-    return Stage(name, cmds, str(body.get("wdir", ".")), deps, outs, metrics)
-
-
-def _vars(doc: Mapping[str, Any], root: Path, params: Mapping[str, Any]) -> dict[str, Any]:
-    ctx: dict[str, Any] = dict(params)
-    for v in doc.get("vars", []) or []:
-        if isinstance(v, dict):
-            ctx = deep_merge(ctx, v)
-        else:  # "file.yaml" or "file.yaml:key1,key2"
-            path, _, keys = str(v).partition(":")
-            data = yaml.safe_load((root / path).read_text()) or {}
-            ctx = deep_merge(ctx, {k: data[k] for k in keys.split(",")} if keys else data)
-    return ctx
-
-
-def load_stages(path: str | Path, params: Mapping[str, Any]) -> dict[str, Stage]:
-    """All stages of ``path`` keyed by their DVC names. ``params``: the contents of params.yaml
-    (DVC's default interpolation context), merged with the file's ``vars``."""
+    ``params``: the values the stage definitions are resolved with. None (or exactly the contents
+    of the project's params.yaml, DVC's default interpolation context): the project's stages as
+    ``dvc repro`` sees them. Other values (params.yaml merged with an overlay such as
+    params/paper.yaml, see :func:`pipeline.params.load_params`): an overlay can change the stage
+    set itself (``variants``, ``mimicgen_variants``, ``finetune_runs``), and DVC resolves dvc.yaml
+    only against the params.yaml on disk, so DVC resolves a scratch copy of dvc.yaml (with the files
+    its ``vars`` load and the project's .dvc/config) beside a params.yaml holding ``params``."""
     path = Path(path)
-    try:
-        doc = yaml.safe_load(path.read_text()) or {}
-    except FileNotFoundError:
-        raise FileNotFoundError(f"no dvc.yaml at {path}") from None
-    ctx = _vars(doc, path.parent, params)
-    out: dict[str, Stage] = {}
-    for base, body in (doc.get("stages") or {}).items():
-        if "foreach" in body:
-            seq = interpolate(body["foreach"], ctx, base)
-            pairs = list(seq.items()) if isinstance(seq, dict) else list(enumerate(seq))
-            for key, item in pairs:
-                # DVC names list items by value when they are scalars, by index otherwise.
-                label = str(key) if isinstance(seq, dict) or isinstance(item, (dict, list)) else str(item)
-                name = f"{base}@{label}"
-                local = {**ctx, "item": item, "key": key}
-                out[name] = _stage(name, interpolate(body["do"], local, name))
-        elif "matrix" in body:
-            axes = {k: interpolate(v, ctx, base) for k, v in body["matrix"].items()}
-            for combo in itertools.product(*axes.values()):
-                item = dict(zip(axes, combo))
-                name = f"{base}@{'-'.join(str(c) for c in combo)}"
-                rest = {k: v for k, v in body.items() if k != "matrix"}
-                out[name] = _stage(name, interpolate(rest, {**ctx, "item": item}, name))
-        else:
-            out[base] = _stage(base, interpolate(body, ctx, base))
-    return out
+    if not path.is_file():
+        raise FileNotFoundError(f"no dvc.yaml at {path}")
+    root = path.parent
+    on_disk = root / "params.yaml"
+    if params is None or (on_disk.is_file() and dict(params) == (yaml.safe_load(on_disk.read_text()) or {})):
+        return _dvc_stages(root, path, path)
+    doc = yaml.safe_load(path.read_text()) or {}
+    with tempfile.TemporaryDirectory(prefix="lada-stages-") as tmp:
+        scratch = Path(tmp)
+        (scratch / ".dvc").mkdir()
+        if (root / ".dvc" / "config").is_file():      # parsing options (parsing.bool, parsing.list)
+            shutil.copy(root / ".dvc" / "config", scratch / ".dvc" / "config")
+        for rel in _vars_files(doc):
+            if ".." in rel.parts or rel.is_absolute():
+                raise ValueError(f"{path}: vars file {rel} lies outside the project; cannot resolve it with an overlay")
+            if rel.as_posix() != "params.yaml" and (root / rel).is_file():
+                (scratch / rel).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy(root / rel, scratch / rel)
+        shutil.copy(path, scratch / "dvc.yaml")
+        (scratch / "params.yaml").write_text(yaml.safe_dump(dict(params), sort_keys=False))
+        return _dvc_stages(scratch, scratch / "dvc.yaml", path, {"core": {"no_scm": True}})
 
 
 def _norm(p: str, wdir: str) -> str:
@@ -237,6 +195,5 @@ def repro_under_parent(root: Path, targets: list[str] | None = None, force: bool
             if rc != 0:
                 raise RuntimeError(f"`dvc {' '.join(args)}` failed in {root} (exit {rc})")
             out = ""
-    dvc_params = yaml.safe_load((root / "params.yaml").read_text()) if (root / "params.yaml").is_file() else {}
-    prune_lock(root, set(load_stages(root / "dvc.yaml", dvc_params or {})))   # the names DVC sees: no overlay
+    prune_lock(root, set(load_stages(root / "dvc.yaml")))   # the names DVC sees: params.yaml, no overlay
     return out

@@ -1,8 +1,8 @@
 """Prefect flows: ``ablations`` (variants × benchmarks fanned out over a process pool) and ``repro``.
 
-Both run the *same* stage commands as DVC: the ``cmd`` of each stage is read from ``dvc.yaml``
-(``foreach``/``matrix`` expanded and ``${...}`` interpolated by :mod:`pipeline.dvcfile`), run as a
-subprocess in the stage's ``wdir``, in dependency order. A command is split into an argument list
+Both run the *same* stage commands as DVC: the ``cmd`` of each stage is read from ``dvc.yaml`` as
+DVC's own index resolves it (:func:`pipeline.dvcfile.load_stages`; under an overlay, resolved with
+the overlay's params), run as a subprocess in the stage's ``wdir``, in dependency order. A command is split into an argument list
 (``shlex``) and run without a shell, so no params value (a variant or benchmark name from a
 Prefect-supplied overlay) can add a shell command; a stage of several commands lists them in
 ``cmd``. Variant and benchmark names are checked against the known ones before anything runs. Afterwards one ``dvc commit -f`` records the

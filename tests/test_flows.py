@@ -1,5 +1,5 @@
-"""pipeline.dvcfile (checked against DVC's own resolver) and the served ``ablations`` deployment run
-end to end with the real Prefect CLI on a toy git+DVC project."""
+"""pipeline.dvcfile (the stages of DVC's own index, an overlay's too) and the served ``ablations``
+deployment run end to end with the real Prefect CLI on a toy git+DVC project."""
 
 from __future__ import annotations
 
@@ -67,23 +67,33 @@ def _toy_project(root: Path, markers: Path) -> None:
         subprocess.run(cmd, cwd=root, check=True, env=env, capture_output=True)
 
 
-def test_dvcfile_matches_dvc_resolver(tmp_path):
+def test_stages_and_their_dag_from_dvcs_index(tmp_path):
     root = tmp_path / "proj"
     _toy_project(root, tmp_path / "markers")
-    ours = load_stages(root / "dvc.yaml", PARAMS)
-    from dvc.repo import Repo
-    with Repo(str(root)) as repo:
-        theirs = {s.name: s for s in repo.index.stages}
-    assert sorted(ours) == sorted(theirs)
-    for name, st in ours.items():
-        ref = theirs[name]
-        assert st.cmds == ([ref.cmd] if isinstance(ref.cmd, str) else list(ref.cmd)), name
-        assert sorted(st.deps) == sorted(str(d.def_path) for d in ref.deps if not d.def_path.endswith(".yaml")), name
-        assert sorted(o.path for o in st.outs) == sorted(str(o.def_path) for o in ref.outs), name
-    assert upstream(ours, "finetune@no_aw-mimicgen") == {"pretrain@no_aw"}
-    assert upstream(ours, "eval_libero@lada") == {"finetune@lada-libero"}
-    assert upstream(ours, "prepare") == set()
-    assert ours["eval_mimicgen@lada"].metrics == ["reports/metrics/eval_mimicgen@lada.json"]
+    stages = load_stages(root / "dvc.yaml")
+    assert load_stages(root / "dvc.yaml", PARAMS) == stages          # params.yaml's own values: the same index
+    assert len(stages) == 1 + 2 + 4 + 2 + 2
+    assert stages["pretrain@no_aw"].cmds[0].endswith("models/pretrain/no_aw.txt no_aw-3")
+    assert len(stages["eval_libero@lada"].cmds) == 2 and stages["eval_libero@lada"].wdir == "."
+    assert stages["eval_libero@lada"].deps == ["models/finetune/lada-libero.txt"]       # params deps left out
+    assert stages["eval_mimicgen@lada"].metrics == ["reports/metrics/eval_mimicgen@lada.json"]
+    assert upstream(stages, "finetune@no_aw-mimicgen") == {"pretrain@no_aw"}
+    assert upstream(stages, "eval_libero@lada") == {"finetune@lada-libero"}
+    assert upstream(stages, "prepare") == set()
+
+
+def test_an_overlay_resolves_its_own_stage_set_and_values(tmp_path):
+    """Params other than params.yaml's (an overlay merged in, as the ablations flow passes them):
+    DVC resolves the same dvc.yaml with them, so an overlay's variants are the stages planned and
+    its values are in the commands; the project's files are left as they were."""
+    root = tmp_path / "proj"
+    _toy_project(root, tmp_path / "markers")
+    before = {p: p.read_bytes() for p in root.iterdir() if p.is_file()}
+    stages = load_stages(root / "dvc.yaml", {**PARAMS, "variants": ["lada"], "pretrain": {"steps": 7}})
+    assert sorted(stages) == ["eval_libero@lada", "eval_mimicgen@lada", "finetune@lada-libero",
+                              "finetune@lada-mimicgen", "prepare", "pretrain@lada"]
+    assert stages["pretrain@lada"].cmds[0].endswith("models/pretrain/lada.txt lada-7")
+    assert {p: p.read_bytes() for p in root.iterdir() if p.is_file()} == before
 
 
 def test_ablation_plan_order_and_downstream_closure(tmp_path):
@@ -114,10 +124,14 @@ def test_prune_lock_drops_only_stages_dvc_yaml_no_longer_defines(tmp_path):
     assert prune_lock(tmp_path / "none", set()) == []
 
 
-def test_dvcfile_reports_unresolvable_keys(tmp_path):
-    (tmp_path / "dvc.yaml").write_text("stages:\n  s:\n    cmd: echo ${missing.key}\n")
-    with pytest.raises(KeyError, match=r"stage s: cannot resolve \$\{missing.key\}"):
-        load_stages(tmp_path / "dvc.yaml", {"missing": {}})
+def test_dvcfile_reports_what_dvc_cannot_resolve(tmp_path):
+    """DVC's own message, prefixed with the project's dvc.yaml (not the scratch copy an overlay uses)."""
+    root = tmp_path / "proj"
+    _toy_project(root, tmp_path / "markers")
+    with pytest.raises(ValueError, match=rf"DVC cannot resolve {re.escape(str(root / 'dvc.yaml'))}: .*pretrain.steps"):
+        load_stages(root / "dvc.yaml", {**PARAMS, "pretrain": {}})
+    with pytest.raises(FileNotFoundError, match="no dvc.yaml"):
+        load_stages(tmp_path / "dvc.yaml")
 
 
 def _free_port() -> int:
@@ -221,11 +235,6 @@ def test_real_dvc_yaml_defines_every_stage_of_the_default_ablation_sweep():
     pairs = len(params["variants"]) + len(params["mimicgen_variants"])
     assert len(names) == len(params["variants"]) + 2 * pairs
     assert [n for n in names if n not in stages] == []
-    from dvc.repo import Repo
-    with Repo(str(root)) as repo:                      # our expansion of the real dvc.yaml is DVC's
-        theirs = {s.name: s for s in repo.index.stages}
-    assert sorted(stages) == sorted(theirs)
-    assert all(sorted(o.path for o in stages[n].outs) == sorted(str(o.def_path) for o in theirs[n].outs) for n in stages)
     assert upstream(stages, "finetune@clip_rt-mimicgen") == {"pretrain@clip_rt", "label"}
     assert "finetune@no_aw-mimicgen" not in stages and "eval_mimicgen@no_aw" not in stages    # LIBERO-only ablation
     # one study stage per variant writes its seven fine-tunes, which the study evaluations read
@@ -237,16 +246,26 @@ def test_real_dvc_yaml_defines_every_stage_of_the_default_ablation_sweep():
     assert "eval_mimicgen@no_aw" in stage_names(["no_aw"], ["mimicgen"]) and "eval_mimicgen@no_aw" not in stages
 
 
-@pytest.mark.parametrize("name", ["params.yaml", "params/paper.yaml"])
-def test_finetune_runs_agree_with_the_variant_lists(name):
-    """finetune@<v>-<b> (params finetune_runs) exists exactly for the pairs the eval stages read:
-    every variant on LIBERO (eval_libero over `variants`), `mimicgen_variants` on MimicGen."""
-    import yaml
-    p = yaml.safe_load((Path(__file__).resolve().parents[1] / name).read_text())
-    want = {f"{v}-libero" for v in p["variants"]} | {f"{v}-mimicgen" for v in p["mimicgen_variants"]}
-    assert set(p["finetune_runs"]) == want
+@pytest.mark.parametrize("overlay", [None, "params/paper.yaml", "params/smoke.yaml"])
+def test_every_profile_fine_tunes_exactly_the_pairs_it_evaluates(overlay):
+    """finetune@<v>-<b> (a foreach over params finetune_runs: a matrix of variants x benchmarks would
+    add pairs no evaluation reads, e.g. no_aw on MimicGen) exists exactly for the pairs the eval
+    stages read: every variant on LIBERO (eval_libero over `variants`), `mimicgen_variants` on
+    MimicGen. And the ablations flow's default plan under the profile is stages of dvc.yaml as DVC
+    resolves it with the profile's params."""
+    from pipeline.flows import stage_names
+    from pipeline.params import load_params
+
+    root = Path(__file__).resolve().parents[1]
+    p = load_params(root / "params.yaml", overlay=root / overlay if overlay else None)
+    stages = load_stages(root / "dvc.yaml", p)
+    want = {f"finetune@{v}-libero" for v in p["variants"]} | {f"finetune@{v}-mimicgen" for v in p["mimicgen_variants"]}
+    assert {n for n in stages if n.startswith("finetune@")} == want
     assert all(k == f"{r['variant']}-{r['benchmark']}" for k, r in p["finetune_runs"].items())
     assert set(p["mimicgen_variants"]) <= set(p["variants"]) and set(p["study_variants"]) <= set(p["mimicgen_variants"])
+    names = stage_names(p["variants"], p["benchmarks"], p)
+    assert [n for n in names if n not in stages] == []
+
 
 def test_bytecode_caches_are_not_part_of_stage_dependency_hashes():
     """Stages list code folders as deps (lada/sim, lada/train, ...); a clean clone writes
