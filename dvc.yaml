@@ -17,10 +17,7 @@ stages:
         - lada/sim/__init__.py
         - lada/sim/base.py
         - lada/sim/demos.py
-        - lada/sim/experts.py
-        - lada/sim/experts_articulated.py
-        - lada/sim/experts_geom.py
-        - lada/sim/experts_insert.py
+        - lada/sim/experts
         - lada/sim/libero.py
         - lada/sim/meshes.py
         - lada/sim/mimicgen
@@ -80,6 +77,7 @@ stages:
       deps:
         - data/labelled
         - lada/train
+        - lada/variants.py
         - lada/hashing.py
         - lada/model.py
         - lada/losses.py
@@ -113,6 +111,7 @@ stages:
         - models/pretrain/${item.variant}
         - data/labelled
         - lada/train
+        - lada/variants.py
         - lada/hashing.py
         - lada/model.py
         - lada/losses.py
@@ -248,6 +247,7 @@ stages:
         - lada/stats.py
         - lada/model.py
         - lada/train
+        - lada/variants.py
         - lada/baselines/clip_rt.py
         - lada/losses.py
         - lada/soft_labels.py
@@ -289,6 +289,7 @@ stages:
         - pipeline/stages/studies.py
         - lada/model.py
         - lada/train
+        - lada/variants.py
         - lada/baselines/clip_rt.py
         - lada/losses.py
         - lada/soft_labels.py
@@ -324,6 +325,7 @@ stages:
         - pipeline/stages/studies.py
         - lada/model.py
         - lada/train
+        - lada/variants.py
         - lada/baselines/clip_rt.py
         - lada/losses.py
         - lada/soft_labels.py
@@ -353,6 +355,7 @@ stages:
       - lada/policy.py
       - lada/hashing.py
       - lada/train
+      - lada/variants.py
       - lada/baselines/clip_rt.py
       - lada/losses.py
       - lada/soft_labels.py
@@ -378,6 +381,9 @@ stages:
       - reports/metrics
       - reports/curves
       - lada/report.py
+      - lada/variants.py
+      - lada/soft_labels.py
+      - lada/baselines/clip_rt.py
       - lada/stats.py
       - lada/reported.py
       - pipeline/stages/report.py

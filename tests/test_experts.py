@@ -11,9 +11,10 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from lada.sim.base import get_suite, make_env, make_expert  # noqa: E402
-from lada.sim.experts import PickPlace, plan_skills  # noqa: E402
-from lada.sim.experts_articulated import Drawer, Knob  # noqa: E402
-from lada.sim.experts_geom import find_handle, hand_clearance, push_path, segment_distance  # noqa: E402
+from lada.sim.experts.articulated import Drawer, Knob  # noqa: E402
+from lada.sim.experts.dispatch import plan_skills  # noqa: E402
+from lada.sim.experts.geom import find_handle, hand_clearance, push_path, segment_distance  # noqa: E402
+from lada.sim.experts.pick_place import PickPlace  # noqa: E402
 
 
 def test_plan_orders_open_then_knobs_then_place_then_close():

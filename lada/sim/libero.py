@@ -206,7 +206,7 @@ def make_libero_env(task: TaskSpec, **render_options: Any) -> LiberoEnv:
 
 
 def _make_expert(task: TaskSpec) -> Any:
-    from lada.sim.experts import make_libero_expert
+    from lada.sim.experts.dispatch import make_libero_expert
 
     return make_libero_expert(task)
 

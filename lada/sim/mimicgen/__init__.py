@@ -27,7 +27,7 @@ def tasks(variant: str) -> list[TaskSpec]:
 
 
 def make_mimicgen_env(task: TaskSpec, **render_options: Any) -> Any:
-    from lada.sim.mimicgen.base_env import MimicGenSimEnv
+    from lada.sim.mimicgen.sim_env import MimicGenSimEnv
 
     return MimicGenSimEnv(task, **render_options)
 

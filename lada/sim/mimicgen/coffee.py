@@ -8,11 +8,12 @@ from typing import Any
 import numpy as np
 
 from lada.sim.mimicgen import assets
-from lada.sim.mimicgen.base_env import MimicGenEnv
+from lada.sim.mimicgen.base_env import MimicGenEnv, register_family
 
 LID_CLOSED_MAX = math.radians(15.0)
 
 
+@register_family("Coffee")
 class CoffeeEnv(MimicGenEnv):
     def _make_objects(self) -> dict[str, Any]:
         return {"machine": assets.xml_object(assets.coffee_machine_xml(), "machine", fixed=True),

@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from lada.sim.mimicgen.base_env import MimicGenEnv
+from lada.sim.mimicgen.base_env import MimicGenEnv, register_family
 
 CUBE_HALF = {"cubeA": 0.02, "cubeB": 0.025, "cubeC": 0.02}
 _WOOD = {"cubeA": ("WoodRed", (1, 0, 0, 1)), "cubeB": ("WoodGreen", (0, 1, 0, 1)), "cubeC": ("WoodBlue", (0, 0, 1, 1))}
@@ -30,6 +30,7 @@ def on_top(env: MimicGenEnv, top: str, bottom: str, xy_tol: float = 0.02) -> boo
     return bool(np.linalg.norm(pa[:2] - pb[:2]) < xy_tol and abs(dz) < 0.01 and env.touching(top, bottom))
 
 
+@register_family("Stack")
 class StackEnv(MimicGenEnv):
     def _make_objects(self) -> dict[str, Any]:
         return {n: make_cube(n) for n in ("cubeA", "cubeB")}

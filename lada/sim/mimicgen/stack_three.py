@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from typing import Any
 
-from lada.sim.mimicgen.base_env import MimicGenEnv
+from lada.sim.mimicgen.base_env import MimicGenEnv, register_family
 from lada.sim.mimicgen.stack import make_cube, on_top
 
 
+@register_family("StackThree")
 class StackThreeEnv(MimicGenEnv):
     def _make_objects(self) -> dict[str, Any]:
         return {n: make_cube(n) for n in ("cubeA", "cubeB", "cubeC")}

@@ -7,9 +7,10 @@ from typing import Any
 import numpy as np
 
 from lada.sim.mimicgen import assets
-from lada.sim.mimicgen.base_env import MimicGenEnv
+from lada.sim.mimicgen.base_env import MimicGenEnv, register_family
 
 
+@register_family("Threading")
 class ThreadingEnv(MimicGenEnv):
     def _make_objects(self) -> dict[str, Any]:
         return {"needle": assets.xml_object(assets.needle_xml(), "needle", fixed=False),

@@ -7,11 +7,12 @@ from typing import Any
 import numpy as np
 
 from lada.sim.mimicgen import assets
-from lada.sim.mimicgen.base_env import MimicGenEnv
+from lada.sim.mimicgen.base_env import MimicGenEnv, register_family
 
 XY_TOL, Z_TOL = 0.02, 0.02
 
 
+@register_family("ThreePieceAssembly")
 class ThreePieceAssemblyEnv(MimicGenEnv):
     def _make_objects(self) -> dict[str, Any]:
         return {"base": assets.xml_object(assets.base_xml(), "base", fixed=True),

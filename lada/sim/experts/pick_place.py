@@ -1,21 +1,12 @@
-"""Scripted LIBERO experts from privileged state, composed per task from its BDDL goal predicates.
+"""Pick and place for the scripted LIBERO experts: ``On``/``In`` an object or a region.
 
-A task's goal (``parsed_problem["goal_state"]``, e.g. ``[["in", "alphabet_soup_1",
-"basket_1_contain_region"]]``) becomes a list of skills (the non-pick ones live in
-:mod:`lada.sim.experts_articulated`): ``On``/``In`` -> pick and place (``In`` a closed drawer
-opens it first; ``On`` a table region, for a plate too wide and flat to pick -> slide it there),
-``Open``/``Close`` a drawer -> pull its handle bar / push it shut, ``Close`` a hinged door ->
-push it along its arc, ``TurnOn``/``TurnOff`` -> turn a stove knob. Skills run opening first, then knobs, placing, and closing last. New tasks need no new code where their
-predicates are covered; an uncovered one (``Open`` a hinged door) raises naming it. Every skill
-emits the 7-D OSC_POSE action a policy emits ([-1, 1] = +-5 cm, +-0.5 rad per step; gripper -1
-open, +1 close).
-
-What mattered (DESIGN.md): a small integral term in the position loop (proportional OSC stops
-2-3 cm short), gripper pointing down with yaw taken from the live finger pads, grasps scored
-against neighbouring objects, and steering the carried object, not the hand, onto the target.
-Objects too wide for the fingers are taken by the rim when open-topped (bowls, mugs) and by the
-handle when lidded (moka pots: a rim grasp slips); the hand flies in above tall neighbours; and
-objects put on one region (two pots on a stove) get side-by-side slots in it.
+What mattered (DESIGN.md): the gripper pointing down with yaw taken from the live finger pads,
+grasps scored against neighbouring objects, and steering the carried object, not the hand, onto
+the target. Objects too wide for the fingers are taken by the rim when open-topped (bowls, mugs)
+and by the handle when lidded (moka pots: a rim grasp slips); the hand flies in above tall
+neighbours; and objects put on one region (two pots on a stove) get side-by-side slots in it. An
+object put in an open drawer goes where it clears the cabinet above
+(:func:`lada.sim.experts.articulated.drawer_place_xy`).
 """
 
 from __future__ import annotations
@@ -24,79 +15,11 @@ from typing import Any
 
 import numpy as np
 
-from lada.sim.base import TaskSpec
-from lada.sim.experts_geom import (FINGER_OPENING, axis_angle_of, body_boxes, body_points,
-                                   find_handle, frame, grasp_candidates, segment_distance)
-
-POS_SCALE = 0.05     # OSC_POSE: action 1.0 = 5 cm position delta
-ROT_SCALE = 0.5      # OSC_POSE: action 1.0 = 0.5 rad orientation delta
-DOWN = np.array([0.0, 0.0, -1.0])
-
-
-class Hand:
-    """Closed-loop Cartesian control of the Panda through OSC_POSE deltas (PI on position)."""
-
-    def __init__(self, env: Any) -> None:
-        raw = env.raw
-        self.sim = raw.sim
-        self.robot = raw.robots[0]
-        m = self.sim.model
-        pads = self.robot.gripper.important_geoms
-        self.pad_ids = [m.geom_name2id(pads["left_fingerpad"][0]), m.geom_name2id(pads["right_fingerpad"][0])]
-        # The closing axis in the hand frame, from the live finger pads (robust to gripper models).
-        rot = self.rot()
-        self.close_local = rot.T @ self.closing_axis()
-        self.approach_local = np.array([0.0, 0.0, 1.0])   # grip_site z points out of the palm
-        self.integral = np.zeros(3)
-
-    def pos(self) -> np.ndarray:
-        return np.array(self.sim.data.site_xpos[self.robot.eef_site_id])
-
-    def rot(self) -> np.ndarray:
-        return np.array(self.sim.data.site_xmat[self.robot.eef_site_id]).reshape(3, 3)
-
-    def pads(self) -> np.ndarray:
-        return np.array(self.sim.data.geom_xpos[self.pad_ids])   # (2, 3)
-
-    def closing_axis(self) -> np.ndarray:
-        d = self.pads()
-        v = d[0] - d[1]
-        return v / max(np.linalg.norm(v), 1e-9)
-
-    def opening(self) -> float:
-        """Distance between the finger pads (m); ~0.0 when closed on nothing."""
-        d = self.pads()
-        return float(np.linalg.norm(d[0] - d[1]))
-
-    def reset_integral(self) -> None:
-        self.integral[:] = 0.0
-
-    def approach_axis(self) -> np.ndarray:
-        """World direction the palm points (the grip site's z axis) (3,)."""
-        return self.rot() @ self.approach_local
-
-    def action(self, target: np.ndarray, yaw_axis: np.ndarray | None, grip: float,
-               max_step: float = 1.0, kp: float = 1.2, ki: float = 0.08,
-               approach: np.ndarray = DOWN) -> np.ndarray:
-        """OSC_POSE action (7,) moving the grip site to ``target`` (3,), fingers along ``yaw_axis``.
-
-        ``approach`` (3,) is where the palm points: down for table-top grasps, horizontal for a
-        drawer handle. The closing axis is ``yaw_axis`` made orthogonal to it.
-        """
-        err = np.asarray(target, dtype=np.float64) - self.pos()
-        self.integral = np.clip(self.integral + err, -0.15, 0.15)
-        a_pos = np.clip((kp * err + ki * self.integral) / POS_SCALE, -max_step, max_step)
-        rot = self.rot()
-        approach = np.asarray(approach, dtype=np.float64)
-        u = self.closing_axis() if yaw_axis is None else np.asarray(yaw_axis, dtype=np.float64)
-        u = u - approach * (u @ approach) / (approach @ approach)
-        if np.linalg.norm(u) < 1e-6:             # live axis along the new approach: any orthogonal one
-            u = np.cross(approach, [0.0, 0.0, 1.0] if abs(approach[2]) < 0.9 else [1.0, 0.0, 0.0])
-        if u @ self.closing_axis() < 0:          # the fingers are symmetric: take the nearer sign
-            u = -u
-        desired = frame(u, approach) @ frame(self.close_local, self.approach_local).T
-        a_rot = np.clip(axis_angle_of(desired @ rot.T) / ROT_SCALE, -1.0, 1.0)
-        return np.concatenate([a_pos, a_rot, [grip]])
+from lada.sim.experts.articulated import drawer_place_xy
+from lada.sim.experts.geom import (FINGER_OPENING, body_boxes, body_points, find_handle,
+                                   grasp_candidates, segment_distance)
+from lada.sim.experts.hand import Hand
+from lada.sim.experts.skill import Phased
 
 
 def _body_id(raw: Any, name: str) -> int:
@@ -110,7 +33,7 @@ def _scene_points(raw: Any, exclude: set[str]) -> np.ndarray:
     return np.concatenate(pts) if pts else np.zeros((0, 3))
 
 
-class PickPlace:
+class PickPlace(Phased):
     """Pick ``obj`` and put it on/in ``target`` (an object or a region site).
 
     ``slot`` = (k, n): the k-th of n objects put on the same region (two moka pots on one stove),
@@ -118,9 +41,9 @@ class PickPlace:
     """
 
     def __init__(self, obj: str, target: str, slot: tuple[int, int] = (0, 1)) -> None:
+        super().__init__()
         self.obj, self.target, self.slot = obj, target, slot
-        self.phase, self.t, self.tries = "plan", 0, 0
-        self.prev: np.ndarray | None = None
+        self.tries = 0
 
     # -- privileged geometry -------------------------------------------------------------
     def _obj_points(self, raw: Any) -> np.ndarray:
@@ -143,8 +66,6 @@ class PickPlace:
             top = float(pts[:, 2].max()) if len(pts) else surface
             site = raw.object_sites_dict[self.target]
             if getattr(site, "joints", None) and parent in raw.obj_body_id:
-                from lada.sim.experts_articulated import drawer_place_xy
-
                 xy_in = drawer_place_xy(raw, self.target, self._obj_points(raw), xyz, site)
                 if xy_in is not None:
                     return xy_in, surface, max(top, surface)
@@ -226,16 +147,6 @@ class PickPlace:
         return (centre, yaw) if width < FINGER_OPENING - 0.004 else None
 
     # -- the state machine ---------------------------------------------------------------
-    def _go(self, phase: str, hand: Hand) -> None:
-        self.phase, self.t, self.prev = phase, 0, None
-        hand.reset_integral()
-
-    def _stalled(self, hand: Hand) -> bool:
-        p = hand.pos()
-        moved = np.inf if self.prev is None else np.linalg.norm(p - self.prev)
-        self.prev = p
-        return self.t > 8 and moved < 0.0008
-
     def step(self, env: Any, hand: Hand) -> tuple[np.ndarray, bool]:
         raw = env.raw
         self.t += 1
@@ -313,88 +224,3 @@ class PickPlace:
         # retreat: lift the open hand clear so it does not drag the object off the target
         tgt = hand.pos() * [1, 1, 0] + [0, 0, top + 0.12]
         return hand.action(tgt, self.yaw_axis, -1.0), self.t > 15
-
-
-class LiberoExpert:
-    """:class:`lada.sim.base.Expert` for one LIBERO task: its goal predicates as a skill sequence."""
-
-    def __init__(self, task: TaskSpec) -> None:
-        self.task = task
-        self.skills: list[Any] = []
-        self.hand: Hand | None = None
-
-    def reset(self, env: Any) -> None:
-        self.hand = Hand(env)
-        self.skills = plan_skills(env.raw.parsed_problem["goal_state"], self.task, env.raw)
-        self.k = 0
-
-    def act(self, env: Any) -> np.ndarray:
-        """The next OSC_POSE action (7,)."""
-        assert self.hand is not None, "call reset(env) first"
-        while self.k < len(self.skills):
-            a, finished = self.skills[self.k].step(env, self.hand)
-            if finished:
-                self.k += 1
-            return a
-        return self.hand.action(self.hand.pos(), None, -1.0)   # all skills done: hold still
-
-
-# Skill order: open what must be opened, turn knobs before pots sit next to them, place, then close
-# (a drawer or microwave is closed only after the object is in it).
-_ORDER = {"open": 0, "turnon": 1, "turnoff": 1, "on": 2, "in": 2, "close": 3}
-
-
-def plan_skills(goal: list[list[str]], task: TaskSpec, raw: Any = None) -> list[Any]:
-    """BDDL goal predicates -> skills; raises naming the predicate when one is not covered.
-
-    With the env's ``raw`` domain, ``In`` a closed drawer's region first opens that drawer.
-    """
-    from lada.sim.experts_articulated import DoorClose, Drawer, Knob, Push, is_pushable
-    from lada.sim.experts_insert import InsertPlace, needs_side_entry
-
-    skills: list[Any] = []
-    preds = sorted(goal, key=lambda p: _ORDER.get(p[0].lower(), 9))   # stable: BDDL order within a kind
-    opened: set[str] = set()
-    on_targets = [p[2] for p in preds if p[0].lower() == "on" and len(p) == 3]
-    for pred in preds:
-        name = pred[0].lower()
-        if name in ("on", "in") and len(pred) == 3:
-            tgt = pred[2]
-            if (name == "in" and raw is not None and tgt in raw.object_sites_dict
-                    and raw.object_sites_dict[tgt].joints and tgt not in opened
-                    and _is_drawer(raw, tgt) and not raw.object_states_dict[tgt].is_open()):
-                skills.append(Drawer(tgt, want_open=True))
-                opened.add(tgt)
-            if name == "on" and raw is not None and is_pushable(raw, pred[1], tgt):
-                skills.append(Push(pred[1], tgt))
-            elif name == "in" and raw is not None and needs_side_entry(raw, pred[1], tgt):
-                skills.append(InsertPlace(pred[1], tgt))
-            else:
-                placed = sum(1 for sk in skills if isinstance(sk, PickPlace) and sk.target == tgt)
-                slot = (placed, on_targets.count(tgt)) if name == "on" else (0, 1)
-                skills.append(PickPlace(pred[1], tgt, slot))
-        elif name in ("open", "close") and len(pred) == 2 and _is_drawer(raw, pred[1]):
-            skills.append(Drawer(pred[1], want_open=name == "open"))
-            opened.add(pred[1])
-        elif name == "close" and len(pred) == 2:
-            skills.append(DoorClose(pred[1]))
-        elif name in ("turnon", "turnoff") and len(pred) == 2:
-            skills.append(Knob(pred[1], want_on=name == "turnon"))
-        else:
-            raise NotImplementedError(f"{task.suite} task {task.task_id} ({task.name}): no expert skill "
-                                      f"for predicate {pred}")
-    return skills
-
-
-def _is_drawer(raw: Any, name: str) -> bool:
-    """True when ``name``'s articulation is a slide joint (a drawer), False for a hinge (a door)."""
-    if raw is None:
-        return True
-    from lada.sim.experts_articulated import _joint_of
-
-    jid, _ = _joint_of(raw, name)
-    return int(raw.sim.model._model.jnt_type[jid]) == 2
-
-
-def make_libero_expert(task: TaskSpec) -> LiberoExpert:
-    return LiberoExpert(task)

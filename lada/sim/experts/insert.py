@@ -18,10 +18,10 @@ from typing import Any
 
 import numpy as np
 
-from lada.sim.experts import DOWN, Hand
-from lada.sim.experts_articulated import TURN_RATE, _Phased
-from lada.sim.experts_geom import (FINGER_OPENING, body_boxes, collision_geoms, find_handle,
-                                   geom_corners, rot_z, subtree_bodies)
+from lada.sim.experts.geom import (FINGER_OPENING, body_boxes, collision_geoms, find_handle, geom_corners,
+                                   rot_z, subtree_bodies)
+from lada.sim.experts.hand import DOWN, TURN_RATE, Hand
+from lada.sim.experts.skill import Phased
 
 SIDE_PITCH = 0.5  # rad the palm points below level in the grasp from the side
 HAND_HEIGHT = 0.10  # m of hand above the grip site that a top-down place needs under a ceiling
@@ -116,7 +116,7 @@ def needs_side_entry(raw: Any, obj: str, region: str) -> bool:
     return bool(mask.any()) and en.ceiling - en.floor < height + HAND_HEIGHT
 
 
-class InsertPlace(_Phased):
+class InsertPlace(Phased):
     """Pick ``obj`` by its handle and put it into ``region`` through the enclosure's opening.
 
     Two grasps. First the handle from above (the hand's yaw turns the object about it): the
