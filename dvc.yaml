@@ -78,6 +78,7 @@ stages:
         - data/labelled
         - lada/train
         - lada/variants.py
+        - lada/variants.py
         - lada/hashing.py
         - lada/model.py
         - lada/losses.py
@@ -111,6 +112,7 @@ stages:
         - models/pretrain/${item.variant}
         - data/labelled
         - lada/train
+        - lada/variants.py
         - lada/variants.py
         - lada/hashing.py
         - lada/model.py
@@ -248,6 +250,7 @@ stages:
         - lada/model.py
         - lada/train
         - lada/variants.py
+        - lada/variants.py
         - lada/baselines/clip_rt.py
         - lada/losses.py
         - lada/soft_labels.py
@@ -290,6 +293,7 @@ stages:
         - lada/model.py
         - lada/train
         - lada/variants.py
+        - lada/variants.py
         - lada/baselines/clip_rt.py
         - lada/losses.py
         - lada/soft_labels.py
@@ -326,6 +330,7 @@ stages:
         - lada/model.py
         - lada/train
         - lada/variants.py
+        - lada/variants.py
         - lada/baselines/clip_rt.py
         - lada/losses.py
         - lada/soft_labels.py
@@ -356,6 +361,7 @@ stages:
       - lada/hashing.py
       - lada/train
       - lada/variants.py
+      - lada/variants.py
       - lada/baselines/clip_rt.py
       - lada/losses.py
       - lada/soft_labels.py
@@ -381,6 +387,9 @@ stages:
       - reports/metrics
       - reports/curves
       - lada/report.py
+      - lada/variants.py
+      - lada/soft_labels.py
+      - lada/baselines/clip_rt.py
       - lada/variants.py
       - lada/soft_labels.py
       - lada/baselines/clip_rt.py
