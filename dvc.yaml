@@ -78,7 +78,6 @@ stages:
         - data/labelled
         - lada/train
         - lada/variants.py
-        - lada/variants.py
         - lada/hashing.py
         - lada/model.py
         - lada/losses.py
@@ -112,7 +111,6 @@ stages:
         - models/pretrain/${item.variant}
         - data/labelled
         - lada/train
-        - lada/variants.py
         - lada/variants.py
         - lada/hashing.py
         - lada/model.py
@@ -250,7 +248,6 @@ stages:
         - lada/model.py
         - lada/train
         - lada/variants.py
-        - lada/variants.py
         - lada/baselines/clip_rt.py
         - lada/losses.py
         - lada/soft_labels.py
@@ -293,7 +290,6 @@ stages:
         - lada/model.py
         - lada/train
         - lada/variants.py
-        - lada/variants.py
         - lada/baselines/clip_rt.py
         - lada/losses.py
         - lada/soft_labels.py
@@ -330,7 +326,6 @@ stages:
         - lada/model.py
         - lada/train
         - lada/variants.py
-        - lada/variants.py
         - lada/baselines/clip_rt.py
         - lada/losses.py
         - lada/soft_labels.py
@@ -361,7 +356,6 @@ stages:
       - lada/hashing.py
       - lada/train
       - lada/variants.py
-      - lada/variants.py
       - lada/baselines/clip_rt.py
       - lada/losses.py
       - lada/soft_labels.py
@@ -387,9 +381,6 @@ stages:
       - reports/metrics
       - reports/curves
       - lada/report.py
-      - lada/variants.py
-      - lada/soft_labels.py
-      - lada/baselines/clip_rt.py
       - lada/variants.py
       - lada/soft_labels.py
       - lada/baselines/clip_rt.py
