@@ -32,3 +32,24 @@ def soft_label_matrix(t: Any, r: Any, g: Any, weights: Sequence[float] = (1.0, 1
 def hard_label_matrix(t: Any, r: Any, g: Any) -> Any:
     """(N, N): 1 where all three primitives match, else 0."""
     return _to_float(_match(t) & _match(r) & _match(g))
+
+
+def expected_label_matrix(probs: Sequence[Any], weights: Sequence[float] | None = None) -> Any:
+    """The contrastive targets a model would *expect* from its own primitive predictions.
+
+    ``probs``: for each primitive (translation, rotation, gripper) an (N, C) tensor of predicted
+    class probabilities. Two different frames match on a primitive with probability
+    ``Σ_c p_i(c) p_j(c)`` (independent predictions); a frame always matches itself. ``weights``:
+    the soft S of :func:`soft_label_matrix` (the weighted mean of the three match probabilities),
+    or None for :func:`hard_label_matrix` (all three match: their product). (N, N) torch float.
+    Used as similarities it gives the reference excess of
+    :func:`lada.train.pretraining.evaluate` (what a model that knew no more about a frame's
+    primitives than its heads would reach)."""
+    import torch
+    matches = [p @ p.T for p in probs]                                          # (N, N) each
+    if weights is None:
+        s = matches[0] * matches[1] * matches[2]
+    else:
+        w = [float(x) for x in weights]
+        s = sum(wi * m for wi, m in zip(w, matches)) / sum(w)
+    return s.fill_diagonal_(1.0) if isinstance(s, torch.Tensor) else s

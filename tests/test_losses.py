@@ -124,3 +124,20 @@ def test_target_entropy_and_excess_by_hand():
     assert excess_summary(loss, h, math.log(2), 1)["excess"] == pytest.approx(0.6 * math.log(4), rel=1e-5)
     with pytest.raises(ValueError):
         excess_summary(0.0, 0.0, 0.0, 0)
+
+
+def test_expected_label_matrix_is_s_for_certain_heads_and_flat_for_ignorant_ones():
+    """What a model's primitive heads imply for S: certain and right -> S itself (soft and hard);
+    uniform -> the same value for every pair of different frames."""
+    import torch
+
+    from lada.soft_labels import expected_label_matrix, hard_label_matrix, soft_label_matrix
+    g = torch.Generator().manual_seed(0)
+    ids = [torch.randint(0, c, (12,), generator=g) for c in (7, 7, 2)]
+    onehot = [torch.nn.functional.one_hot(i, c).double() for i, c in zip(ids, (7, 7, 2))]
+    w = (4.0, 2.0, 1.0)
+    assert torch.allclose(expected_label_matrix(onehot, w), soft_label_matrix(*ids, weights=w).double())
+    assert torch.equal(expected_label_matrix(onehot, None), hard_label_matrix(*ids).double())
+    flat = expected_label_matrix([torch.full((12, c), 1.0 / c, dtype=torch.float64) for c in (7, 7, 2)], w)
+    off = flat[~torch.eye(12, dtype=torch.bool)]
+    assert torch.allclose(off, torch.full_like(off, (4 / 7 + 2 / 7 + 1 / 2) / 7)) and torch.all(flat.diag() == 1)

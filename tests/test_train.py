@@ -433,6 +433,10 @@ def test_soft_contrastive_paths_learn_where_the_primitives_are_visible(tmp_path)
         assert c["uniform"] == pytest.approx(math.log(16) - c["entropy"])
         assert 0 <= c["excess_ratio"] < 0.5, (name, c)
     assert h["retrieval_accuracy"] >= 2 * h["retrieval_majority"]
+    # the heads read the drawn primitives too: the similarity they imply learns part of the excess
+    ref = h["contrastive"]["heads_reference"]
+    assert ref["entropy"] == pytest.approx(h["contrastive"]["L_a"]["entropy"])
+    assert 0 <= ref["excess"] and ref["excess_ratio"] < 1.0, ref
     t = m["train"]
     assert t["excess_uniform"] == pytest.approx(math.log(16) - t["H_S"])
     assert t["L_a_excess"] == pytest.approx(t["L_a"] - t["H_S"])
@@ -527,10 +531,10 @@ def test_training_stages_resume_an_interrupted_dvc_repro():
 def test_every_profile_names_its_t_sne_datasets_among_its_pretraining_sources():
     """The embeddings stage reads its frames from params (embeddings.datasets -> pretrain.sources),
     so a profile without libero_90/Coffee_D0 (paper: OXE; smoke: four datasets) still runs it."""
-    import yaml
+    from pipeline.params import load_params, load_profile
     root = Path(__file__).resolve().parents[1]
-    for f in ("params.yaml", "params/paper.yaml", "params/smoke.yaml"):
-        p = yaml.safe_load((root / f).read_text())
+    for f, p in [("params.yaml", load_params(root / "params.yaml")),
+                 *((f"params/{n}.yaml", load_profile(n, root)) for n in ("paper", "smoke"))]:
         names = p["embeddings"]["datasets"]
         assert names and set(names) <= set(p["pretrain"]["sources"]), f
     assert "--frames" not in (root / "dvc.yaml").read_text().split("embeddings:", 1)[1].split("deps:", 1)[0]

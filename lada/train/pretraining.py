@@ -28,7 +28,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from lada.losses import at_least_fp32, excess_summary, soft_info_nce_rows, target_entropy_rows
+from lada.losses import at_least_fp32, excess_summary, normalise_rows, soft_info_nce_rows, target_entropy_rows
 from lada.train import checkpoint as C
 from lada.train import distributed as D
 from lada.train.augment import augment, center_crop
@@ -70,6 +70,7 @@ def evaluate(objective: PretrainObjective, data: Any, cfg: PretrainConfig, batch
     counts = torch.zeros(5, dtype=torch.float64)       # samples, retrieval hits, retrieval majority, class hits, ·
     class_hist = torch.zeros(50, dtype=torch.float64)
     contrastive = torch.zeros(6, dtype=torch.float64)  # per-row sums (loss, entropy, ln N) of L_a, L_m
+    reference = torch.zeros(1, dtype=torch.float64)    # per-row sum of the heads' reference loss
     crop = cfg.augment.crop_scale if cfg.augment.enabled else 1.0
     class_text = None
     if objective.family.motion_classes:
@@ -79,8 +80,10 @@ def evaluate(objective: PretrainObjective, data: Any, cfg: PretrainConfig, batch
         A = at_least_fp32(objective.embed(center_crop(batch["image"], crop).to(dev), batch["instruction"]))
         y = {n: batch[n].long() for n in PRIMITIVES}
         if class_text is None:
-            pred = {n: v.argmax(1).cpu() for n, v in model.primitive_logits(A).items()}
+            logits = model.primitive_logits(A)
+            pred = {n: v.argmax(1).cpu() for n, v in logits.items()}
             contrastive += torch.tensor(_contrastive_sums(objective, A, batch, y))
+            reference += _heads_reference_sum(objective, logits, y)
         else:
             from lada.baselines.clip_rt import decode
             from lada.primitives import decompose
@@ -100,10 +103,11 @@ def evaluate(objective: PretrainObjective, data: Any, cfg: PretrainConfig, batch
         counts[0] += len(own)
         counts[1] += (sims.argmax(1).cpu() == own).sum()
         counts[2] += torch.bincount(own).max()
-    flat = torch.cat([counts, contrastive, class_hist] + [hist[n] for n in PRIMITIVES] + [hits[n] for n in PRIMITIVES])
+    flat = torch.cat([counts, contrastive, reference, class_hist] + [hist[n] for n in PRIMITIVES]
+                     + [hits[n] for n in PRIMITIVES])
     flat = D.sum_over_ranks(flat)
-    counts, contrastive, class_hist = flat[:5], flat[5:11].tolist(), flat[11:61]
-    parts = flat[61:].split([sizes[n] for n in PRIMITIVES] * 2)
+    counts, contrastive, reference, class_hist = flat[:5], flat[5:11].tolist(), float(flat[11]), flat[12:62]
+    parts = flat[62:].split([sizes[n] for n in PRIMITIVES] * 2)
     hist, hits = dict(zip(PRIMITIVES, parts[:len(PRIMITIVES)])), dict(zip(PRIMITIVES, parts[len(PRIMITIVES):]))
     present = {n: hist[n] > 0 for n in PRIMITIVES}
     total = float(counts[0])
@@ -124,7 +128,9 @@ def evaluate(objective: PretrainObjective, data: Any, cfg: PretrainConfig, batch
         out["contrastive"] = {"L_CL": excess_summary(*contrastive[:3], int(total))}
     else:
         out["contrastive"] = {"L_a": excess_summary(*contrastive[:3], int(total)),
-                              "L_m": excess_summary(*contrastive[3:], int(total))}
+                              "L_m": excess_summary(*contrastive[3:], int(total)),
+                              # both paths share the targets S, so one reference serves them
+                              "heads_reference": excess_summary(reference, *contrastive[1:3], int(total))}
     objective.train(was_training)
     return out
 
@@ -140,6 +146,21 @@ def _contrastive_sums(objective: PretrainObjective, A: torch.Tensor, batch: dict
     l_a = float(soft_info_nce_rows(A, A, S, objective.temperature).sum())
     l_m = float(soft_info_nce_rows(A, P, S, objective.temperature).sum())
     return [l_a, H, log_n, l_m, H, log_n]
+
+
+def _heads_reference_sum(objective: PretrainObjective, logits: dict[str, torch.Tensor],
+                         y: dict[str, torch.Tensor]) -> float:
+    """One held-out batch -> the per-row sum of ``-Σ_j q_ij log q̂_ij``: the contrastive loss of a
+    model whose similarities were exactly what its own primitive heads predict (q̂ = the rows of
+    :func:`lada.soft_labels.expected_label_matrix`, normalised), against the true targets q.
+    Its excess says how much of the learnable part is within reach of what the embedding knows
+    about an unseen frame's primitives, measured through the heads."""
+    from lada.soft_labels import expected_label_matrix
+    probs = [torch.softmax(at_least_fp32(logits[n]), dim=1) for n in PRIMITIVES]
+    weights = objective.soft_weights if objective.variant_spec.soft_labels else None
+    q_hat = normalise_rows(expected_label_matrix(probs, weights))
+    q = normalise_rows(objective.targets(*(y[n].to(q_hat.device) for n in PRIMITIVES)).to(q_hat.dtype))
+    return float(-(q * torch.log(q_hat.clamp_min(1e-30))).sum())
 
 
 def _clip_rt_sums(objective: PretrainObjective, A: torch.Tensor, class_text: torch.Tensor,
@@ -163,7 +184,8 @@ def pretrain(cfg: PretrainConfig, out_dir: str | Path, log_fn: LogFn | None = No
     info = D.init(device)
     seed_everything(cfg.seed, cfg.deterministic)
     spec = cfg.spec()
-    model = LadaModel(cfg.model, spec)
+    # a resumed run's weights come from its last.pt: OpenCLIP's random-init notice would be false
+    model = LadaModel(cfg.model, spec, weights_follow=bool(resume) and C.last_path(out_dir).is_file())
     objective = get_variant(cfg.variant).objective(model, cfg).to(info.device)
     if train_data is None:
         train_data, heldout_data = build_datasets(cfg, model.image_size, info)
