@@ -135,7 +135,9 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
         libero_10: data/labelled/libero_10
       # libero_goal's tasks share one scene: the generalization study's two held-out instructions
       # stay out of Table 1's model (1500 steps with them: the goal task 0/20; 3000 without: 14/20)
-      task_ratio: {"push the plate to the front of the stove": 0.0, "put the wine bottle on top of the cabinet": 0.0}
+      task_ratio:
+        "push the plate to the front of the stove": 0.0
+        "put the wine bottle on top of the cabinet": 0.0
     mimicgen:                    # multi-task over the nine MimicGen variants
       chunk: 4
       steps: 800
@@ -156,22 +158,30 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
       chunk: 8
       steps: 600
       sources: {libero_goal: data/labelled/libero_goal}
-      task_ratio: {"push the plate to the front of the stove": 0.0, "put the wine bottle on top of the cabinet": 0.0}
+      task_ratio:
+        "push the plate to the front of the stove": 0.0
+        "put the wine bottle on top of the cabinet": 0.0
     goal_r20:
       chunk: 8
       steps: 20
       sources: {libero_goal: data/labelled/libero_goal}
-      task_ratio: {"push the plate to the front of the stove": 0.2, "put the wine bottle on top of the cabinet": 0.2}
+      task_ratio:
+        "push the plate to the front of the stove": 0.2
+        "put the wine bottle on top of the cabinet": 0.2
     goal_r50:
       chunk: 8
       steps: 20
       sources: {libero_goal: data/labelled/libero_goal}
-      task_ratio: {"push the plate to the front of the stove": 0.5, "put the wine bottle on top of the cabinet": 0.5}
+      task_ratio:
+        "push the plate to the front of the stove": 0.5
+        "put the wine bottle on top of the cabinet": 0.5
     goal_r100:
       chunk: 8
       steps: 600
       sources: {libero_goal: data/labelled/libero_goal}
-      task_ratio: {"push the plate to the front of the stove": 1.0, "put the wine bottle on top of the cabinet": 1.0}
+      task_ratio:
+        "push the plate to the front of the stove": 1.0
+        "put the wine bottle on top of the cabinet": 1.0
     # multi-task study: single-task fine-tunes (the multi-task model is `mimicgen` above)
     single_Stack: {chunk: 4, steps: 300, heldout_fraction: 0.1, sources: {Stack_D0: data/labelled/Stack_D0}}
     single_StackThree: {chunk: 4, steps: 100, heldout_fraction: 0.25, sources: {StackThree_D0: data/labelled/StackThree_D0}}

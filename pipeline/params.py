@@ -1,10 +1,14 @@
 """Parameters and provenance for a stage run: params.yaml (+ overlay), a stable hash, git state, DVC experiment.
 
 Stages read their knobs through :func:`load_params` so that the values DVC tracks (``params.yaml``
-keys listed per stage in ``dvc.yaml``) are exactly the values the code sees. An overlay
-(``params/paper.yaml``) is deep-merged on top; it comes from the ``overlay`` argument or the
-``LADA_PARAMS_OVERLAY`` environment variable. ``LADA_SEED`` overrides the top-level ``seed`` key:
-the ablation flow uses it to run extra seeds without editing ``params.yaml``.
+keys listed per stage in ``dvc.yaml``) are exactly the values the code sees. A *profile*
+(``params/paper.yaml``, ``params/smoke.yaml``) is an overlay: only what differs from
+``params.yaml``, applied by :func:`apply_overlay` (rules there and in docs/profiles.md).
+``lada repro --profile NAME`` hands it to DVC as ``dvc exp run --set-param`` overrides
+(:func:`set_param_overrides`), so the params.yaml DVC records holds the profile's values.
+``load_params`` also applies an overlay from its ``overlay`` argument or ``$LADA_PARAMS_OVERLAY``
+(the ablation flow's ``params_file``). ``LADA_SEED`` overrides the top-level ``seed`` key: the
+ablation flow uses it to run extra seeds without editing ``params.yaml``.
 """
 
 from __future__ import annotations
@@ -49,6 +53,234 @@ def deep_merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, An
     return out
 
 
+# ---------------------------------------------------------------- profiles (overlays)
+
+PROFILES_DIR = "params"          # params/<name>.yaml: `lada repro --profile <name>`
+PROFILE_ENV = "LADA_PROFILE"     # set by `lada repro --profile` for the stages: see git_info
+ADD, DROP = "+", "~"             # overlay key prefixes, as in `dvc exp run -S +key=v` / `-S ~key`
+
+
+class OverlayError(ValueError):
+    """An overlay that does not fit params.yaml: a key it lacks (a typo unless written ``+key``),
+    a ``+key`` it already has, a ``~key`` it lacks or given a value."""
+
+
+def _marker(key: Any) -> tuple[str, Any]:
+    if isinstance(key, str) and key[:1] in (ADD, DROP) and len(key) > 1:
+        return key[0], key[1:]
+    return "", key
+
+
+def _no_markers(value: Any, path: str, where: str) -> None:
+    """A subtree taken as is (new, or replacing a non-mapping) has nothing to merge into."""
+    if isinstance(value, Mapping):
+        for k, v in value.items():
+            if _marker(k)[0]:
+                raise OverlayError(f"{where}: {path}.{k}: '{k[0]}' marks a key of params.yaml to add or "
+                                   f"remove, but {path} is not merged into params.yaml (it is new or replaces a value)")
+            _no_markers(v, f"{path}.{k}", where)
+
+
+def apply_overlay(base: Mapping[str, Any], overlay: Mapping[str, Any], where: str = "overlay",
+                  _prefix: str = "") -> dict[str, Any]:
+    """``base`` (params.yaml) with ``overlay`` (a profile) applied; neither is modified.
+
+    * ``key: value`` overrides a key params.yaml has (else an error naming the key path: a typo
+      guard). Mappings merge key by key; any other value (a list, a scalar, null) replaces.
+    * ``+key: value`` adds a key params.yaml lacks (an error if it has it); the value is taken as is.
+    * ``~key:`` (no value: null) removes a key params.yaml has (an error if it lacks it).
+
+    ``null`` is a value like any other (``model.pretrained: null``); only ``~`` removes.
+    """
+    out = dict(base)
+    seen: dict[Any, str] = {}
+    for raw, value in overlay.items():
+        mark, key = _marker(raw)
+        path = f"{_prefix}{key}"
+        if key in seen:
+            raise OverlayError(f"{where}: {path} is given twice ({seen[key]!r} and {raw!r})")
+        seen[key] = raw
+        if mark == DROP:
+            if key not in base:
+                raise OverlayError(f"{where}: ~{path} removes a key params.yaml does not have")
+            if value is not None:
+                raise OverlayError(f"{where}: ~{path} removes the key and takes no value, got {value!r}")
+            del out[key]
+        elif mark == ADD:
+            if key in base:
+                raise OverlayError(f"{where}: +{path} adds a key params.yaml already has (override it as {key!r})")
+            _no_markers(value, path, where)
+            out[key] = value
+        else:
+            if key not in base:
+                raise OverlayError(f"{where}: {path} is not a key of params.yaml (a typo? a key the profile "
+                                   f"adds is written '+{key}')")
+            if isinstance(value, Mapping) and isinstance(base[key], Mapping):
+                out[key] = apply_overlay(base[key], value, where, f"{path}.")
+            else:
+                _no_markers(value, path, where)
+                out[key] = value
+    return out
+
+
+def same(a: Any, b: Any) -> bool:
+    """Equal as parsed YAML, types included (``1``, ``1.0`` and ``true`` differ), key order aside."""
+    return json.dumps(a, sort_keys=True, default=repr) == json.dumps(b, sort_keys=True, default=repr)
+
+
+def profile_path(profile: str | os.PathLike[str], root: str | os.PathLike[str] | None = None) -> Path:
+    """``paper`` -> ``<root>/params/paper.yaml``; a path (``x/y.yaml``, absolute or from the root) as is.
+    Unknown -> ValueError naming the profiles there are."""
+    root = Path(root) if root is not None else repo_root()
+    text = str(profile)
+    if text.endswith((".yaml", ".yml")) or os.sep in text or "/" in text:
+        p = Path(text)
+        p = p if p.is_absolute() else root / p
+        if not p.is_file():
+            raise ValueError(f"profile file not found: {p}")
+        return p
+    p = root / PROFILES_DIR / f"{text}.yaml"
+    if not p.is_file():
+        known = sorted(q.stem for q in (root / PROFILES_DIR).glob("*.yaml"))
+        raise ValueError(f"unknown profile {text!r}; known: {', '.join(known) or 'none'} "
+                         f"({PROFILES_DIR}/<name>.yaml), or a path to an overlay file")
+    return p
+
+
+def load_profile(profile: str | os.PathLike[str], root: str | os.PathLike[str] | None = None,
+                 base: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """``params.yaml`` (or ``base``) with the profile's overlay applied: the params a
+    ``lada repro --profile`` run records. No ``$LADA_SEED`` / ``$LADA_PARAMS_OVERLAY``."""
+    root = Path(root) if root is not None else repo_root()
+    p = profile_path(profile, root)
+    return apply_overlay(base if base is not None else _read_yaml(root / PARAMS_FILE), _read_yaml(p), _rel(p, root))
+
+
+def _rel(p: Path, root: Path) -> str:
+    try:
+        return str(p.resolve().relative_to(Path(root).resolve()))
+    except ValueError:
+        return str(p)
+
+
+# `dvc exp run --set-param` takes Hydra override patterns: keys must be identifiers (no spaces),
+# strings are quoted; an override the grammar cannot say is an error, never a silent change.
+_HYDRA_KEY = re.compile(r"[A-Za-z_][A-Za-z0-9_\-]*")
+
+
+def _hydra_key(key: Any, path: str) -> str:
+    if not isinstance(key, str) or not _HYDRA_KEY.fullmatch(key):
+        raise OverlayError(f"{path}: the key {key!r} cannot be written in a `dvc exp run --set-param` "
+                           f"override (keys must match {_HYDRA_KEY.pattern}); change it in params.yaml instead")
+    return key
+
+
+def _hydra_value(v: Any, path: str) -> str:
+    if v is None:
+        return "null"
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if v != v or v in (float("inf"), float("-inf")):
+            raise OverlayError(f"{path}: {v!r} is not a value a profile may set")
+        r = repr(v)
+        if "e" in r and "." not in r.split("e")[0]:          # Hydra reads 1e-05 as a string, 1.0e-05 as a float
+            m, e = r.split("e")
+            r = f"{m}.0e{e}"
+        return r
+    if isinstance(v, str):
+        if "\\" in v or "${" in v:
+            raise OverlayError(f"{path}: the string {v!r} holds a backslash or '${{': "
+                               "a `--set-param` override would not keep it as written")
+        return "'" + v.replace("'", "\\'") + "'"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_hydra_value(x, f"{path}[{i}]") for i, x in enumerate(v)) + "]"
+    if isinstance(v, Mapping):
+        return "{" + ", ".join(f"{_hydra_key(k, path)}: {_hydra_value(x, f'{path}.{k}')}" for k, x in v.items()) + "}"
+    raise OverlayError(f"{path}: a {type(v).__name__} is not a params value")
+
+
+def set_param_overrides(current: Mapping[str, Any], target: Mapping[str, Any], _prefix: str = "") -> list[str]:
+    """The ``dvc exp run --set-param`` overrides (Hydra patterns) that turn ``current`` into
+    ``target``: ``~key`` removes, ``+key=v`` adds, ``key=v`` changes a value (a mapping replaced
+    by a non-mapping, or the reverse: ``~key`` then ``+key=v``). Mappings are compared key by key,
+    lists as a whole. Only the keys an override names must be Hydra identifiers."""
+    out: list[str] = []
+
+    def key(k: Any) -> str:
+        return f"{_prefix}{_hydra_key(k, _prefix + str(k))}"
+
+    for k in current:
+        if k not in target:
+            out.append(f"~{key(k)}")
+    for k, t in target.items():
+        if k not in current:
+            out.append(f"+{key(k)}={_hydra_value(t, _prefix + str(k))}")
+            continue
+        c = current[k]
+        if same(c, t):
+            continue
+        if isinstance(c, Mapping) and isinstance(t, Mapping):
+            out.extend(set_param_overrides(c, t, f"{key(k)}."))
+        elif isinstance(c, Mapping) or isinstance(t, Mapping):
+            out += [f"~{key(k)}", f"+{key(k)}={_hydra_value(t, key(k))}"]
+        else:
+            out.append(f"{key(k)}={_hydra_value(t, key(k))}")
+    return out
+
+
+def check_overrides_with_dvc(params_file: str | os.PathLike[str], overrides: list[str],
+                             target: Mapping[str, Any]) -> None:
+    """Apply ``overrides`` to a copy of ``params_file`` with DVC's own ``--set-param`` code and
+    require exactly ``target``: what DVC will write is what the profile means, or an error
+    naming the first key that differs."""
+    import shutil
+    import tempfile
+
+    from dvc.utils.hydra import apply_overrides
+
+    with tempfile.TemporaryDirectory(prefix="lada-profile-") as tmp:
+        copy = Path(tmp) / PARAMS_FILE
+        shutil.copyfile(params_file, copy)
+        if overrides:
+            apply_overrides(copy, overrides)
+        try:
+            got = _read_yaml(copy)
+        except ValueError as e:
+            # DVC re-dumps the whole file (ruamel, 80 columns): a flow-style mapping whose keys hold
+            # spaces ({"a long key": 1, ...}) wraps a key over two lines, which no YAML parser reads
+            raise OverlayError(f"`dvc exp run --set-param` would write a params.yaml that does not parse "
+                               f"({' '.join(str(e).split()).replace(str(copy), 'params.yaml')}); write that "
+                               "mapping of params.yaml in block style") from None
+    if not same(got, target):
+        flat_got, flat_want = flatten(got), flatten(dict(target))
+        bad = sorted(k for k in set(flat_got) | set(flat_want)
+                     if k not in flat_got or k not in flat_want or not same(flat_got[k], flat_want[k]))
+        raise OverlayError(f"`dvc exp run --set-param` would write params.yaml differently from the profile "
+                           f"at {bad[0] if bad else '?'}: {flat_got.get(bad[0]) if bad else got!r} "
+                           f"instead of {flat_want.get(bad[0]) if bad else target!r}")
+
+
+def profile_applied(root: str | os.PathLike[str], profile_rel: str) -> bool:
+    """Whether ``<root>/params.yaml`` is exactly HEAD's params.yaml with HEAD's ``profile_rel``
+    applied (a `lada repro --profile` run's params): then its difference from HEAD is the profile,
+    not an edit."""
+    def show(rel: str) -> dict[str, Any]:
+        text = subprocess.run(["git", "show", f"HEAD:{rel}"], cwd=root, capture_output=True, text=True,
+                              timeout=10, check=True).stdout
+        data = yaml.safe_load(text) or {}
+        if not isinstance(data, dict):
+            raise ValueError(rel)
+        return data
+    try:
+        want = apply_overlay(show(PARAMS_FILE), show(profile_rel), profile_rel)
+        return same(_read_yaml(Path(root) / PARAMS_FILE), want)
+    except (subprocess.SubprocessError, FileNotFoundError, ValueError, yaml.YAMLError):
+        return False
+
+
 def _read_yaml(path: Path) -> dict[str, Any]:
     try:
         data = yaml.safe_load(path.read_text()) or {}
@@ -63,15 +295,17 @@ def _read_yaml(path: Path) -> dict[str, Any]:
 
 def load_params(path: str | os.PathLike[str] | None = None,
                 overlay: str | os.PathLike[str] | None = None) -> dict[str, Any]:
-    """``params.yaml`` (default: at :func:`repo_root`) deep-merged with ``overlay`` or ``$LADA_PARAMS_OVERLAY``,
-    then ``$LADA_SEED`` applied to ``seed``."""
+    """``params.yaml`` (default: at :func:`repo_root`) with ``overlay`` or ``$LADA_PARAMS_OVERLAY``
+    applied (:func:`apply_overlay`: a file path, relative to the root), then ``$LADA_SEED``
+    applied to ``seed``."""
     root = repo_root()
     p = Path(path) if path is not None else root / PARAMS_FILE
     params = _read_yaml(p)
     ov = overlay if overlay is not None else os.environ.get(OVERLAY_ENV) or None
     if ov:
         ovp = Path(ov)
-        params = deep_merge(params, _read_yaml(ovp if ovp.is_absolute() else root / ovp))
+        ovp = ovp if ovp.is_absolute() else root / ovp
+        params = apply_overlay(params, _read_yaml(ovp), _rel(ovp, root))
     seed = os.environ.get(SEED_ENV)
     if seed:
         try:
@@ -144,7 +378,9 @@ def git_info(root: str | os.PathLike[str] | None = None) -> GitInfo:
     """HEAD's commit and whether tracked files are modified. Untracked files do not count (DVC outputs
     and caches live untracked in the workspace), nor do the files a running `dvc repro` rewrites
     (``dvc.lock``, DVC's ``.gitignore`` files, ``reports/``): otherwise every stage after the first
-    of a clean-tree repro would be tagged dirty."""
+    of a clean-tree repro would be tagged dirty. Under ``lada repro --profile`` (``$LADA_PROFILE``,
+    the overlay's path in the repository) params.yaml does not count either if it is exactly HEAD's
+    with HEAD's overlay applied: `dvc exp run` wrote it, and the commit says what it holds."""
     cwd = Path(root) if root is not None else repo_root()
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True,
@@ -154,7 +390,11 @@ def git_info(root: str | os.PathLike[str] | None = None) -> GitInfo:
     except (subprocess.SubprocessError, FileNotFoundError):
         return GitInfo("unknown", False)
     paths = [line[3:].split(" -> ")[-1].strip('"') for line in status.splitlines() if line.strip()]
-    return GitInfo(commit, any(not _pipeline_written(p) for p in paths))
+    changed = [p for p in paths if not _pipeline_written(p)]
+    profile = os.environ.get(PROFILE_ENV)
+    if PARAMS_FILE in changed and profile and profile not in changed and profile_applied(cwd, profile):
+        changed.remove(PARAMS_FILE)
+    return GitInfo(commit, bool(changed))
 
 
 def dvc_experiment() -> str | None:

@@ -1,9 +1,11 @@
 """`lada tables` (the paper's tables and figures from reports/metrics), `lada serve` (the Prefect
 deployments ``ablations/ablations`` and ``repro/repro`` on a local Prefect server) and `lada repro`
-(`dvc repro` grouped under one MLflow parent run)."""
+(`dvc repro` grouped under one MLflow parent run; ``--profile``: a profile's `dvc exp run`)."""
 
 from __future__ import annotations
 
+import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
@@ -68,16 +70,112 @@ def serve(
 
 def repro(
     targets: Optional[list[str]] = typer.Argument(None, help="stages to reproduce (default: all)"),
-    force: bool = typer.Option(False, "--force", help="pass --force to dvc repro"),
+    force: bool = typer.Option(False, "--force", help="pass --force to dvc repro / dvc exp run"),
+    profile: Optional[str] = typer.Option(
+        None, "--profile", help="a profile: params/<name>.yaml (paper, smoke) or a path to an overlay file. "
+        "Runs `dvc exp run --set-param ...` with its differences from params.yaml (docs/profiles.md)"),
+    workspace: bool = typer.Option(
+        False, "--workspace", help="with --profile: run the experiment in this checkout (DVC writes the profile's "
+        "values into params.yaml; an interrupted run resumes with the same command) instead of a temporary copy"),
+    name: Optional[str] = typer.Option(None, "--name", help="with --profile: the DVC experiment's name "
+                                       "(default: <profile>-<UTC date>-<time>)"),
 ) -> None:
-    """`dvc repro` under one MLflow parent run, so every stage run of this repro is grouped (no Prefect needed)."""
-    from pipeline.dvcfile import repro_under_parent
+    """`dvc repro` under one MLflow parent run, so every stage run of this repro is grouped (no Prefect needed).
+    With --profile: the profile's experiment, `dvc exp run`, under the same parent run."""
     from pipeline.params import repo_root
+    if profile is None:
+        if workspace or name:
+            typer.echo("lada repro: --workspace and --name go with --profile", err=True)
+            raise typer.Exit(2)
+        from pipeline.dvcfile import repro_under_parent
+        try:
+            repro_under_parent(repo_root(), targets, force, capture=False)
+        except RuntimeError as e:
+            typer.echo(str(e), err=True)
+            raise typer.Exit(1) from None
+        return
     try:
-        repro_under_parent(repo_root(), targets, force, capture=False)
+        plan = profile_experiment(repo_root(), profile, targets, force, workspace, name)
+    except (ValueError, FileNotFoundError) as e:
+        typer.echo(f"lada repro: {' '.join(str(e).split())}", err=True)
+        raise typer.Exit(2) from None
+    try:
+        run_profile_experiment(plan)
     except RuntimeError as e:
         typer.echo(str(e), err=True)
         raise typer.Exit(1) from None
+    if workspace:
+        typer.echo(f"experiment {plan.name!r}: its params, dvc.lock, reports and outputs are in this checkout")
+    else:
+        typer.echo(f"experiment {plan.name!r} (this checkout is unchanged): `dvc exp show`; `dvc exp apply {plan.name}` "
+                   f"brings its params, dvc.lock, reports and outputs here; `dvc exp branch {plan.name} <branch>` keeps it")
+
+
+@dataclass(frozen=True)
+class ProfilePlan:
+    """One profile's `dvc exp run`: where it runs, the experiment's name, the overlay (its path in
+    the repository), the dvc arguments and the environment."""
+
+    root: Path
+    name: str
+    profile: str
+    args: list[str]
+    env: dict[str, str]
+
+
+def profile_experiment(root: Path, profile: str, targets: Optional[list[str]] = None, force: bool = False,
+                       workspace: bool = False, name: Optional[str] = None) -> ProfilePlan:
+    """Check the profile against params.yaml and plan its `dvc exp run`: ``--set-param`` overrides
+    that turn this checkout's params.yaml into params.yaml + overlay (checked with DVC's own
+    override code to write exactly that), ``--temp`` unless ``workspace``. A bad profile raises
+    ValueError (unknown name, a key params.yaml lacks, ...). A checkout whose params.yaml already
+    is HEAD's with this profile applied (an interrupted ``--workspace`` run) gets no overrides."""
+    import datetime as _dt
+    import re
+
+    from pipeline import tracking
+    from pipeline.dvcfile import tool_env
+    from pipeline.params import (OVERLAY_ENV, PARAMS_FILE, PROFILE_ENV, _read_yaml, _rel, apply_overlay,
+                                 check_overrides_with_dvc, profile_applied, profile_path,
+                                 set_param_overrides)
+
+    path = profile_path(profile, root)
+    rel = _rel(path, root)
+    current = _read_yaml(root / PARAMS_FILE)
+    if not Path(rel).is_absolute() and profile_applied(root, rel):
+        target = current
+    else:
+        target = apply_overlay(current, _read_yaml(path), rel)
+    overrides = set_param_overrides(current, target)
+    check_overrides_with_dvc(root / PARAMS_FILE, overrides, target)
+    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
+    exp = name or f"{re.sub(r'[^A-Za-z0-9_-]+', '-', path.stem)}-{stamp}"
+    args = ["exp", "run", "--name", exp, *([] if workspace else ["--temp"]), *(["--force"] if force else []),
+            *[a for o in overrides for a in ("--set-param", o)], *(targets or [])]
+    env = tool_env()
+    # a --temp run's stages work in .dvc/tmp/exps/<dir>: they find their params.yaml from there
+    # (not $LADA_ROOT), and record into this checkout's MLflow store
+    env.pop("LADA_ROOT", None)
+    env.pop(OVERLAY_ENV, None)               # the profile is in params.yaml: never applied twice
+    env.setdefault("MLFLOW_TRACKING_URI", tracking.tracking_uri(root))
+    if not Path(rel).is_absolute():
+        env[PROFILE_ENV] = rel               # git_info: params.yaml = HEAD's + this overlay is no edit
+    return ProfilePlan(root, exp, rel, args, env)
+
+
+def run_profile_experiment(plan: ProfilePlan) -> None:
+    """The planned `dvc exp run` under one MLflow parent run named ``repro`` (tags: profile, experiment)."""
+    import shutil
+    import subprocess
+
+    from pipeline import tracking
+    tags = {"flow": "repro", "profile": plan.profile, "dvc.experiment": plan.name}
+    with tracking.parent_run("repro", tags, root=plan.root):
+        exe = shutil.which("dvc", path=plan.env["PATH"]) or "dvc"
+        env = {**plan.env, **{k: v for k, v in os.environ.items() if k == tracking.PARENT_ENV}}
+        rc = subprocess.run([exe, *plan.args], cwd=plan.root, env=env).returncode
+        if rc != 0:
+            raise RuntimeError(f"`dvc {' '.join(plan.args[:4])} ...` failed in {plan.root} (exit {rc})")
 
 
 COMMANDS = {"tables": tables, "serve": serve, "repro": repro}
