@@ -46,8 +46,11 @@ def policy_identity(factory: Callable[[], Any]) -> str:
 def episode_config(policy_id: str, task: TaskSpec, proto: EvalProtocol) -> str:
     """Hash of everything that defines an episode besides its (init, seed): policy, task, protocol."""
     extra = {k: v for k, v in sorted(task.extra.items()) if isinstance(v, (str, int, float, bool))}
+    protocol = asdict(proto)
+    if not protocol.get("perturb"):      # unperturbed: the key it had before perturbations existed
+        protocol.pop("perturb", None)
     blob = json.dumps({"policy": policy_id, "task": [task.suite, task.task_id, task.name, task.instruction, extra],
-                       "protocol": asdict(proto)}, sort_keys=True, default=str)
+                       "protocol": protocol}, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 

@@ -2,6 +2,14 @@
 
 Registers libero_spatial/object/goal/10/90 with :mod:`lada.sim.base`. Each task carries its BDDL
 file and its 50 official init states (the package's ``.npz`` arrays, identical to official LIBERO).
+
+It also registers the package's LIBERO-PRO suites, ``<base>_<perturbation>`` for the four
+evaluation suites (:data:`lada.sim.base.LIBERO_PRO_SUITES`): ``swap`` (object positions swapped),
+``object`` (objects of another appearance), ``lan`` (paraphrased instructions) and ``task``
+(modified tasks). Each has its own BDDL files and 50 init states per task, the base suite's tasks in
+the same order, and the base suite's protocol (:func:`base_suite`). The instruction of a ``lan`` or
+``task`` task is its BDDL's ``(:language ...)``, where the paraphrase or the new task lives; ``swap``
+and ``object`` tasks keep the base suite's instruction, so only the scene changes.
 The env runs with camera observations off (robosuite would otherwise render every step) and
 renders only when asked, through :mod:`lada.sim.render`, so demonstrations and evaluation share
 one render path.
@@ -13,16 +21,22 @@ import contextlib
 import functools
 import io
 import os
+import re
 from typing import Any
 
 import numpy as np
 
 from lada.sim.scene_env import RobosuiteSceneMixin
-from lada.sim.base import LIBERO_SUITES, EvalProtocol, TaskSpec, register_suite
+from lada.sim.base import (LIBERO_PRO_BASES, LIBERO_PRO_PERTURBATIONS, LIBERO_SUITES, EvalProtocol, TaskSpec,
+                           register_suite)
 from lada.sim.render import RenderConfig, SceneRenderer
 
 # DESIGN.md, LIBERO protocol (OpenVLA-OFT / CLIP-RT): env steps after the 10 no-op wait steps.
 MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400}
+# LIBERO-PRO suite -> (base suite, perturbation). Spelled out, not parsed: libero_object is a base suite
+# although it ends in "_object", and libero_object_object is its appearance perturbation.
+LIBERO_PRO = {f"{b}_{p}": (b, p) for b in LIBERO_PRO_BASES for p in LIBERO_PRO_PERTURBATIONS}
+_BDDL_INSTRUCTION = ("lan", "task")   # perturbations whose instruction is the BDDL's own
 ENV_SEED = 0
 DEMO_JOINT_NOISE = 0.02               # rad, std of the arm's start joints in demonstration scenes
 
@@ -48,15 +62,33 @@ def _quiet_benchmark(suite: str) -> Any:
         return benchmark.get_benchmark_dict()[suite]()
 
 
+def base_suite(suite: str) -> str:
+    """The LIBERO suite whose protocol ``suite`` uses: itself, or a LIBERO-PRO suite's base suite."""
+    if suite in MAX_STEPS:
+        return suite
+    if suite in LIBERO_PRO:
+        return LIBERO_PRO[suite][0]
+    raise KeyError(f"unknown LIBERO suite {suite!r}; known: {sorted(MAX_STEPS) + sorted(LIBERO_PRO)}")
+
+
+def bddl_instruction(path: str) -> str:
+    """The ``(:language ...)`` of a BDDL file, whitespace-normalised."""
+    with open(path, encoding="utf-8") as f:
+        m = re.search(r"\(:language\s+([^\n]*?)\)\s*$", f.read(), flags=re.MULTILINE)
+    if m is None or not m.group(1).strip():
+        raise ValueError(f"{path}: no (:language ...) instruction")
+    return " ".join(m.group(1).split())
+
+
 @functools.lru_cache(maxsize=None)
 def libero_tasks(suite: str) -> tuple[TaskSpec, ...]:
-    """All tasks of a LIBERO suite in the benchmark's order (task_order_index 0)."""
-    if suite not in MAX_STEPS:
-        raise KeyError(f"unknown LIBERO suite {suite!r}; known: {sorted(MAX_STEPS)}")
+    """All tasks of a LIBERO (or LIBERO-PRO) suite in the benchmark's order (task_order_index 0)."""
+    base = base_suite(suite)
+    perturbation = LIBERO_PRO[suite][1] if suite in LIBERO_PRO else None
     from libero.libero import get_libero_path
 
     bench = _quiet_benchmark(suite)
-    proto = EvalProtocol(max_steps=MAX_STEPS[suite])
+    proto = EvalProtocol(max_steps=MAX_STEPS[base])
     init_root = get_libero_path("init_states")
     specs = []
     for i in range(bench.get_num_tasks()):
@@ -66,10 +98,16 @@ def libero_tasks(suite: str) -> tuple[TaskSpec, ...]:
             raise FileNotFoundError(f"{suite} task {i} ({t.name}): init states missing at {init_path}")
         with np.load(init_path, allow_pickle=False) as z:
             n_inits = int(z["states"].shape[0])
+        bddl = bench.get_task_bddl_file_path(i)
+        extra: dict[str, Any] = {"bddl": bddl, "init_states": init_path}
+        instruction = t.language
+        if perturbation is not None:
+            extra.update(base_suite=base, perturbation=perturbation)
+            if perturbation in _BDDL_INSTRUCTION:
+                instruction = bddl_instruction(bddl)
         specs.append(TaskSpec(
-            suite=suite, task_id=i, name=t.name, instruction=t.language, num_inits=n_inits,
-            protocol=proto,
-            extra={"bddl": bench.get_task_bddl_file_path(i), "init_states": init_path},
+            suite=suite, task_id=i, name=t.name, instruction=instruction, num_inits=n_inits,
+            protocol=proto, extra=extra,
         ))
     return tuple(specs)
 
@@ -112,6 +150,7 @@ class LiberoEnv(RobosuiteSceneMixin):
         self._env.reset()
         self.init_states = load_init_states(task)
         self._renderer: SceneRenderer | None = None
+        self._perturber: Any = None          # lada.sim.perturb.Perturber, built by set_perturbation
         self.init_index: int | None = None
 
     @property
@@ -128,6 +167,25 @@ class LiberoEnv(RobosuiteSceneMixin):
         self._reset_raw()
         self._env.set_init_state(self.init_states[init_index])
         self.init_index = init_index
+        if self._perturber is not None:     # restore the model's visual fields, then this episode's draw
+            self._perturber.apply(self.task.suite, self.task.task_id, init_index)
+
+    def set_perturbation(self, perturb: Any, seed: int) -> None:
+        """Visual perturbations (``"family:magnitude"``, :mod:`lada.sim.perturb`) of the episodes that
+        :meth:`reset` starts from now on, each drawn from (suite, task id, init index, ``seed``).
+        Only visual model fields change; none (``()``) restores the model's own at the next reset."""
+        if not perturb and self._perturber is None:
+            return
+        if self._perturber is None:
+            import mujoco
+
+            from lada.sim.perturb import Perturber, VisualScene, scene_geoms
+
+            m = self.sim.model._model
+            table, objects = scene_geoms(m, [o.root_body for o in self.raw.objects_dict.values()])
+            cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, self.render_cfg.camera)
+            self._perturber = Perturber(VisualScene(m, cam, table, objects))
+        self._perturber.configure(perturb, seed)
 
     def reset_random(self, seed: int) -> None:
         """A fresh scene from the task's own placement sampler (numpy global RNG), seeded.
@@ -150,6 +208,8 @@ class LiberoEnv(RobosuiteSceneMixin):
             for r, noise in zip(robots, saved):
                 r.initialization_noise = noise
         self.init_index = None
+        if self._perturber is not None:     # demonstration scenes are never perturbed
+            self._perturber.restore()
 
     def get_scene(self) -> np.ndarray:
         """Fixture poses (F*7,) float64: body_pos (3) + body_quat (4) of each fixture, in fixtures_dict order.
@@ -211,5 +271,5 @@ def _make_expert(task: TaskSpec) -> Any:
     return make_libero_expert(task)
 
 
-for _suite in LIBERO_SUITES:
+for _suite in LIBERO_SUITES + sorted(LIBERO_PRO):
     register_suite(_suite, functools.partial(lambda s: list(libero_tasks(s)), _suite), make_libero_env, _make_expert)

@@ -40,6 +40,14 @@ class _EnvCache:
                                 reflections=proto.reflections, multisample=proto.multisample,
                                 meshes=proto.meshes)
             self.key = key
+        # Visual perturbations (lada.sim.perturb) are set on every episode's env, so an env kept from
+        # a perturbed evaluation renders unperturbed in the next one; the env applies them at reset.
+        perturb = getattr(proto, "perturb", ())
+        setter = getattr(self.env, "set_perturbation", None)
+        if setter is not None:
+            setter(perturb, proto.seed)
+        elif perturb:
+            raise ValueError(f"{task.suite}: visual perturbations are implemented for LIBERO scenes only")
         return self.env
 
     def drop(self) -> None:

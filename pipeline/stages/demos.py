@@ -28,7 +28,7 @@ def _ids(spec: Optional[str]) -> list[int] | None:
 
 
 def demos(
-    suite: str = typer.Option(..., help="suite name, e.g. libero_object"),
+    suite: str = typer.Option(..., help="suite name, e.g. libero_object, or a LIBERO-PRO suite such as libero_object_swap"),
     out: Optional[Path] = typer.Option(None, help="output folder (states/, frames/, <suite>/<version>/)"),
     per_task: int = typer.Option(50, help="demonstration attempts per task"),
     workers: int = typer.Option(2, help="worker processes (0 = in this process)"),
@@ -45,6 +45,11 @@ def demos(
     inits: Optional[str] = typer.Option(None, help="with --report: init indices, e.g. 0-9 (default all)"),
 ) -> None:
     """Generate (resumably) or report scripted-expert demonstrations for a suite."""
+    from lada.sim.base import known_suites
+
+    if suite not in known_suites():       # one line, before any simulator is built
+        typer.echo(f"lada demos: unknown suite {suite!r}; known: {', '.join(known_suites())}", err=True)
+        raise typer.Exit(code=2)
     os.environ.setdefault("MUJOCO_GL", "egl")
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn

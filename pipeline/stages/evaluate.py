@@ -3,8 +3,10 @@ records, the summary, and the DVC metrics JSON that `lada tables` reads (also lo
 
 params.yaml section read: ``eval.<benchmark>`` with optional ``suites``, ``trials`` (init states
 per task), ``workers``, ``envs_per_worker`` (envs a worker steps, batching their policy
-queries), ``videos_per_task`` and ``protocol`` (overrides of the task protocol), and
-the top-level ``profile`` (the row label in the tables, e.g. "default (small-scale)").
+queries), ``videos_per_task`` and ``protocol`` (overrides of the task protocol; ``protocol.perturb``:
+visual perturbations, as ``--perturb``), and the top-level ``profile`` (the row label in the tables,
+e.g. "default (small-scale)"). LIBERO-PRO suites (``--suites libero_goal_swap``) run with their base
+suite's protocol; see docs/robustness.md.
 """
 
 from __future__ import annotations
@@ -23,13 +25,45 @@ DEFAULT_SUITES = {"libero": ["libero_spatial", "libero_object", "libero_goal", "
 
 
 def _suites_for(benchmark: str, suites: list[str] | None, section: dict[str, Any]) -> list[str]:
-    from lada.sim.base import LIBERO_SUITES, MIMICGEN_VARIANTS
-    known = list(LIBERO_SUITES) if benchmark == "libero" else list(MIMICGEN_VARIANTS)
+    """The suites to evaluate: ``--suites``, else params ``eval.<benchmark>.suites``, else the default
+    four. LIBERO-PRO suites (``libero_goal_swap``, ...) are LIBERO suites with their base suite's protocol."""
+    from lada.sim.base import LIBERO_PRO_SUITES, LIBERO_SUITES, MIMICGEN_VARIANTS
+    known = list(LIBERO_SUITES) + list(LIBERO_PRO_SUITES) if benchmark == "libero" else list(MIMICGEN_VARIANTS)
     chosen = list(suites or section.get("suites") or DEFAULT_SUITES.get(benchmark, known))
     bad = [s for s in chosen if s not in known]
     if bad:
-        raise typer.BadParameter(f"suites {bad} are not {benchmark} suites; known: {known}")
+        raise typer.BadParameter(f"suites {bad} are not {benchmark} suites; known: {', '.join(known)}")
     return chosen
+
+
+def _perturbations(benchmark: str, perturb: list[str] | None, section: dict[str, Any]) -> tuple[str, ...]:
+    """The visual perturbations (``--perturb``, else params ``eval.<benchmark>.protocol.perturb``), in
+    canonical form, written into ``section['protocol']`` so that every episode's protocol (and with
+    it the resume key and the summary) carries them. A bad family or magnitude: one line, exit 2."""
+    from lada.sim.perturb import canonical
+
+    proto = dict(section.get("protocol") or {})
+    spec = perturb if perturb else proto.get("perturb")
+    try:
+        chosen = canonical(spec)
+    except ValueError as e:
+        _fail(f"--perturb: {e}")
+    if chosen and benchmark != "libero":
+        _fail(f"--perturb: visual perturbations are implemented for LIBERO scenes only, not {benchmark}")
+    if chosen:
+        section["protocol"] = {**proto, "perturb": list(chosen)}
+    return chosen
+
+
+def _default_metrics(benchmark: str, variant: str, suites: list[str], perturb: tuple[str, ...], out: Path) -> Path:
+    """``reports/metrics/eval_<benchmark>@<variant>.json``, the one `lada tables` reads a variant's row
+    from; a robustness evaluation (a LIBERO-PRO suite or a perturbation) writes ``<out>/metrics.json``
+    instead, so it never replaces or doubles that row."""
+    from lada.sim.base import LIBERO_PRO_SUITES
+
+    if perturb or set(suites) & set(LIBERO_PRO_SUITES):
+        return out / "metrics.json"
+    return Path("reports/metrics") / f"eval_{benchmark}@{variant}.json"
 
 
 def provenance(params: dict[str, Any]) -> dict[str, Any]:
@@ -192,6 +226,9 @@ def eval(  # noqa: A001 -- the stage is called `lada eval`
     workers: Optional[int] = typer.Option(None, help="rollout processes (default: params, else CPU count)"),
     tasks: Optional[str] = typer.Option(None, help="task ids within each suite, e.g. 0,1 (default: params eval.<benchmark>.tasks, else all)"),
     envs_per_worker: Optional[int] = typer.Option(None, help="envs each worker steps, batching their policy queries (default: params, else 1)"),
+    perturb: Optional[list[str]] = typer.Option(None, help="visual perturbation family:magnitude, repeatable, e.g. "
+                                                "camera:0.05 (LIBERO; docs/robustness.md; default: params "
+                                                "eval.<benchmark>.protocol.perturb, else none)"),
 ) -> None:
     """Evaluate one checkpoint: per-task and per-suite success with Wilson 95% intervals."""
     if benchmark not in BENCHMARKS:
@@ -209,9 +246,10 @@ def eval(  # noqa: A001 -- the stage is called `lada eval`
     if envs_per_worker is not None:
         section["envs_per_worker"] = envs_per_worker
     chosen = _suites_for(benchmark, suites, section)
+    perturbations = _perturbations(benchmark, perturb, section)
     n_trials = trials if trials is not None else section.get("trials")
     n_workers = workers if workers is not None else int(section.get("workers") or os.cpu_count() or 1)
-    metrics_path = metrics or Path("reports/metrics") / f"eval_{benchmark}@{variant}.json"
+    metrics_path = metrics or _default_metrics(benchmark, variant, chosen, perturbations, out)
     stage = f"eval_{benchmark}"
     # task ids: one list for every suite, or {suite: [ids]}; None = every task
     task_ids = _parse_tasks(tasks) if tasks else section.get("tasks")
@@ -228,7 +266,7 @@ def eval(  # noqa: A001 -- the stage is called `lada eval`
                   "checkpoint": str(checkpoint) if served is None else served["checkpoint"],
                   **({"policy_server": served} if served is not None else {}),
                   **provenance(params), "suites": chosen, "tasks": task_ids,
-                  "trials_per_task": n_trials, **summary}
+                  "trials_per_task": n_trials, "perturb": list(perturbations), **summary}
         tmp = out / ".summary.json.tmp"
         tmp.write_text(json.dumps(result, indent=2, sort_keys=True, default=str) + "\n")
         os.replace(tmp, out / "summary.json")
