@@ -276,14 +276,15 @@ def ablations_cluster(engine: str = "dask", address: str | None = None, workers:
 
 
 def serve() -> None:
-    """Serve the ``eval-episodes`` and ``ablations-cluster`` deployments from this process (blocks;
-    next to ``lada serve``'s, see docs/cluster.md). Needs PREFECT_API_URL."""
+    """Serve every deployment of the project from this process (blocks; what ``lada serve``
+    starts): ``ablations/ablations``, ``repro/repro``, ``eval-episodes/eval-episodes`` and
+    ``ablations-cluster/ablations-cluster``. Needs PREFECT_API_URL."""
     from prefect import serve as prefect_serve
     from prefect.deployments.runner import EntrypointType
-    # the imported module's flows (not __main__'s): the flow-run process loads them by module path
-    from pipeline import cluster
+    # the imported modules' flows (not __main__'s): the flow-run process loads them by module path
+    from pipeline import cluster, flows
     prefect_serve(*(f.to_deployment(name=f.name, entrypoint_type=EntrypointType.MODULE_PATH)
-                    for f in (cluster.eval_episodes, cluster.ablations_cluster)))
+                    for f in (flows.ablations, flows.repro, cluster.eval_episodes, cluster.ablations_cluster)))
 
 
 if __name__ == "__main__":

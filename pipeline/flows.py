@@ -8,9 +8,9 @@ Prefect-supplied overlay) can add a shell command; a stage of several commands l
 ``cmd``. Variant and benchmark names are checked against the known ones before anything runs. Afterwards one ``dvc commit -f`` records the
 stages that ran, so a later ``dvc repro`` does not redo them. DVC is never run concurrently: parallel
 ``dvc repro`` processes in one workspace collide on DVC's lock, so the fan-out happens in Prefect
-(``ProcessPoolTaskRunner`` here; on a cluster swap in ``prefect_dask.DaskTaskRunner`` or
-``prefect_ray.RayTaskRunner`` — ``pip install prefect-dask`` / ``prefect-ray`` — with the same
-flow body, since tasks only run shell commands on a shared workspace).
+(``ProcessPoolTaskRunner`` here; :mod:`pipeline.cluster` runs the same flow body on a Dask
+cluster through ``prefect_dask.DaskTaskRunner``, since tasks only run shell commands on a
+shared workspace).
 
 One flow run = one MLflow parent run; the stage processes inherit its id (``LADA_PARENT_RUN_ID``).
 """
@@ -305,7 +305,8 @@ def launch(root: Path, port: int = 4200, wait_s: float = 90.0) -> dict[str, Any]
                 raise RuntimeError(f"Prefect server did not come up on {api}; see {home / 'server.log'}")
             time.sleep(0.5)
     env["PREFECT_API_URL"] = api
-    record["serve_pid"] = _spawn([sys.executable, "-m", "pipeline.flows", "serve"], env,
+    # every deployment, the cluster flows' too (pipeline.cluster imports this module, not back)
+    record["serve_pid"] = _spawn([sys.executable, "-m", "pipeline.cluster", "serve"], env,
                                  home / "serve.log", root).pid
     (home / "lada-serve.json").write_text(json.dumps(record, indent=2) + "\n")
     return record
@@ -363,23 +364,3 @@ def stop(root: Path) -> list[int]:
     stopped = stop_pids([p for p in (rec.get("serve_pid"), rec.get("server_pid")) if p])
     rec_path.unlink()
     return stopped
-
-
-def serve() -> None:
-    """Serve ``ablations/ablations`` and ``repro/repro`` from this process (blocks). Needs PREFECT_API_URL."""
-    from prefect import serve as prefect_serve
-    from prefect.deployments.runner import EntrypointType
-    prefect_serve(
-        ablations.to_deployment(name="ablations", entrypoint_type=EntrypointType.MODULE_PATH),
-        repro.to_deployment(name="repro", entrypoint_type=EntrypointType.MODULE_PATH),
-    )
-
-
-if __name__ == "__main__":
-    if sys.argv[1:] == ["serve"]:
-        # Serve the flows of the *imported* module: run as __main__, their entrypoint would read
-        # "__main__.ablations", which the flow-run subprocess cannot load.
-        import pipeline.flows
-        pipeline.flows.serve()
-    else:
-        raise SystemExit("usage: python -m pipeline.flows serve")
