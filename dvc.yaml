@@ -21,6 +21,7 @@ stages:
         - lada/sim/libero.py
         - lada/sim/meshes.py
         - lada/sim/mimicgen
+        - lada/sim/perturb.py
         - lada/sim/render.py
         - lada/sim/scene_env.py
         - lada/data/rlds.py

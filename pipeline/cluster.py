@@ -47,11 +47,23 @@ def _logger() -> Any:
 def check_scheduler(address: str, timeout: float = CONNECT_TIMEOUT_S) -> int:
     """Connect to the Dask scheduler at ``address``; the number of workers it has now.
     ``ValueError`` in one line when none answers within ``timeout`` s or the address is malformed."""
+    import socket
+
     from distributed import Client
+    from distributed.comm import parse_address
+    from distributed.comm.addressing import parse_host_port
     try:
+        # a plain TCP probe first: refused or unroutable addresses fail here, in one line, without
+        # starting Dask's client IO loop (whose start-up alone can outlast its own 10 s wait on a
+        # loaded machine and then fails with a bare AssertionError)
+        scheme, loc = parse_address(address)
+        if scheme in ("tcp", "tls"):
+            host, port = parse_host_port(loc)
+            with socket.create_connection((host, port), timeout=timeout):
+                pass
         with Client(address, timeout=timeout) as client:
             return len(client.scheduler_info(n_workers=-1).get("workers", {}))
-    except (OSError, TimeoutError, ValueError, TypeError) as e:
+    except (OSError, TimeoutError, ValueError, TypeError, AssertionError) as e:
         msg = " ".join(str(e).split()) or type(e).__name__
         raise ValueError(f"no Dask scheduler at {address!r}: {msg}") from None
 
