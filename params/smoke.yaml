@@ -72,7 +72,7 @@ eval:
     tasks: {~libero_spatial: , ~libero_object: , ~libero_10: }
     trials: 1
     +protocol: {max_steps: 24}   # episodes cut at 24 steps: a rollout is exercised, not solved
-  mimicgen:                      # one episode: Stack_D0
+  mimicgen:                      # one episode: Stack_D0 (Table 2's other columns: not measured)
     suites: [Stack_D0]
     trials: 1
     +protocol: {max_steps: 24}
@@ -81,7 +81,7 @@ embeddings:
   datasets: [libero_goal, Stack_D0]
 multitask:
   tasks: {~StackThree: , ~Threading: }
-variants: [lada, clip_rt]        # the method and the baseline (Table 3's ablation rows: not measured)
-mimicgen_variants: [lada, clip_rt]
-finetune_runs: {~no_scl-libero: , ~no_aw-libero: , ~no_scl-mimicgen: }
+variants: [lada, clip_rt]        # the method and the baseline on LIBERO (Table 3's ablation rows: not measured)
+mimicgen_variants: [lada]        # Table 2 and the multi-task study's multi-task model: LaDA's
+finetune_runs: {~no_scl-libero: , ~no_aw-libero: , ~no_scl-mimicgen: , ~clip_rt-mimicgen: }
 study_variants: [lada]           # the two studies' stages for LaDA (their CLIP-RT* bars: not measured)

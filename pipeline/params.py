@@ -42,17 +42,6 @@ def repo_root(start: str | os.PathLike[str] | None = None) -> Path:
     return here
 
 
-def deep_merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
-    """``over`` on top of ``base``; nested mappings merge, everything else (lists included) replaces."""
-    out = dict(base)
-    for k, v in over.items():
-        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
-            out[k] = deep_merge(out[k], v)
-        else:
-            out[k] = v
-    return out
-
-
 # ---------------------------------------------------------------- profiles (overlays)
 
 PROFILES_DIR = "params"          # params/<name>.yaml: `lada repro --profile <name>`
@@ -153,10 +142,11 @@ def load_profile(profile: str | os.PathLike[str], root: str | os.PathLike[str] |
     ``lada repro --profile`` run records. No ``$LADA_SEED`` / ``$LADA_PARAMS_OVERLAY``."""
     root = Path(root) if root is not None else repo_root()
     p = profile_path(profile, root)
-    return apply_overlay(base if base is not None else _read_yaml(root / PARAMS_FILE), _read_yaml(p), _rel(p, root))
+    return apply_overlay(base if base is not None else read_yaml(root / PARAMS_FILE), read_yaml(p), relative_to_root(p, root))
 
 
-def _rel(p: Path, root: Path) -> str:
+def relative_to_root(p: Path, root: Path) -> str:
+    """``p`` as a path inside ``root`` (``params/paper.yaml``), else as given."""
     try:
         return str(p.resolve().relative_to(Path(root).resolve()))
     except ValueError:
@@ -247,7 +237,7 @@ def check_overrides_with_dvc(params_file: str | os.PathLike[str], overrides: lis
         if overrides:
             apply_overrides(copy, overrides)
         try:
-            got = _read_yaml(copy)
+            got = read_yaml(copy)
         except ValueError as e:
             # DVC re-dumps the whole file (ruamel, 80 columns): a flow-style mapping whose keys hold
             # spaces ({"a long key": 1, ...}) wraps a key over two lines, which no YAML parser reads
@@ -276,12 +266,13 @@ def profile_applied(root: str | os.PathLike[str], profile_rel: str) -> bool:
         return data
     try:
         want = apply_overlay(show(PARAMS_FILE), show(profile_rel), profile_rel)
-        return same(_read_yaml(Path(root) / PARAMS_FILE), want)
+        return same(read_yaml(Path(root) / PARAMS_FILE), want)
     except (subprocess.SubprocessError, FileNotFoundError, ValueError, yaml.YAMLError):
         return False
 
 
-def _read_yaml(path: Path) -> dict[str, Any]:
+def read_yaml(path: Path) -> dict[str, Any]:
+    """A params file as the stages read it (PyYAML); a clear error if it is missing or not a mapping."""
     try:
         data = yaml.safe_load(path.read_text()) or {}
     except FileNotFoundError:
@@ -300,12 +291,12 @@ def load_params(path: str | os.PathLike[str] | None = None,
     applied to ``seed``."""
     root = repo_root()
     p = Path(path) if path is not None else root / PARAMS_FILE
-    params = _read_yaml(p)
+    params = read_yaml(p)
     ov = overlay if overlay is not None else os.environ.get(OVERLAY_ENV) or None
     if ov:
         ovp = Path(ov)
         ovp = ovp if ovp.is_absolute() else root / ovp
-        params = apply_overlay(params, _read_yaml(ovp), _rel(ovp, root))
+        params = apply_overlay(params, read_yaml(ovp), relative_to_root(ovp, root))
     seed = os.environ.get(SEED_ENV)
     if seed:
         try:

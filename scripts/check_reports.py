@@ -2,8 +2,9 @@
 and figure that dvc.yaml declares exists and parses, and every measured table row names this
 profile. Exit 1 with one line per problem (``python scripts/check_reports.py [ROOT]``).
 
-Used by ``scripts/smoke_repro.sh`` (CI runs the whole DAG on params/smoke.yaml), and by hand
-after a real run. It checks form, never values: a 0 % cell is well formed.
+Used by ``scripts/smoke_repro.sh`` (CI runs the whole DAG on the smoke profile, then applies that
+experiment to its scratch clone and checks it), and by hand after a real run. It checks form, never
+values: a 0 % cell is well formed, and so is a "—" (not measured) cell.
 """
 
 from __future__ import annotations
@@ -81,6 +82,8 @@ def _check_table(path: Path, profile: str, problems: list[str]) -> None:
     ours = [line for line in text.splitlines() if "(ours)" in line]
     if not ours:
         problems.append(f"{path}: no measured '(ours)' row")
+    elif not any(f"measured · {profile} ·" in line for line in ours):
+        problems.append(f"{path}: no '(ours)' row is measured under the profile {profile!r} (all not measured)")
     for line in ours:
         if f"measured · {profile} ·" not in line and "—" not in line:
             problems.append(f"{path}: a measured row does not name the profile {profile!r}: {line[:80]}")

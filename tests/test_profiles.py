@@ -104,7 +104,7 @@ def test_set_param_overrides_are_what_dvc_applies(tmp_path):
     ov = P.set_param_overrides(base, target)
     assert "~a.gone" in ov and "a.b=0.0001" in ov and "+a.n=null" in ov and "~l" in ov and "+l={x: true}" in ov
     assert P.same(_dvc_writes(base, ov, tmp_path), target)
-    P.check_overrides_with_dvc(tmp_path / "params.yaml", [], P._read_yaml(tmp_path / "params.yaml"))
+    P.check_overrides_with_dvc(tmp_path / "params.yaml", [], P.read_yaml(tmp_path / "params.yaml"))
     assert P.set_param_overrides(target, target) == []
 
 
@@ -130,7 +130,7 @@ def test_what_set_param_cannot_say_is_an_error_not_a_silent_change(tmp_path):
 def test_each_profile_is_what_dvc_exp_run_writes_into_params_yaml(profile, tmp_path):
     """The profile's overrides, applied by DVC's own --set-param code to the real params.yaml,
     give exactly params.yaml + overlay, read back by the stages' YAML reader."""
-    current = P._read_yaml(ROOT / "params.yaml")
+    current = P.read_yaml(ROOT / "params.yaml")
     target = P.load_profile(profile, ROOT)
     ov = P.set_param_overrides(current, target)
     assert ov and all(o.startswith(("~", "+")) or "=" in o for o in ov)
@@ -159,7 +159,7 @@ def test_the_paper_profile_is_the_paper_scale():
         assert all(s.endswith("_no_noops") for s in b["sources"] if s.startswith("libero")), name
     assert "task_ratio" not in p["finetune"]["benchmarks"]["libero"]
     assert p["finetune"]["benchmarks"]["goal_r20"]["task_ratio"] == \
-        P._read_yaml(ROOT / "params.yaml")["finetune"]["benchmarks"]["goal_r20"]["task_ratio"]
+        P.read_yaml(ROOT / "params.yaml")["finetune"]["benchmarks"]["goal_r20"]["task_ratio"]
     assert p["eval"]["libero"]["tasks"] is None and "tasks" in p["eval"]["libero"]        # null: every task
     assert p["eval"]["libero"]["trials"] == p["eval"]["mimicgen"]["trials"] == p["generalization"]["trials"] == 50
     assert "envs_per_worker" not in p["eval"]["libero"] and len(p["eval"]["mimicgen"]["suites"]) == 9
@@ -169,7 +169,7 @@ def test_the_paper_profile_is_the_paper_scale():
 
 def test_overlays_hold_only_differences():
     """No overlay entry restates a value params.yaml already has."""
-    base = P._read_yaml(ROOT / "params.yaml")
+    base = P.read_yaml(ROOT / "params.yaml")
 
     def restated(b, ov, path=""):
         for k, v in ov.items():
@@ -181,7 +181,7 @@ def test_overlays_hold_only_differences():
             elif P.same(b[key], v):
                 yield f"{path}{key}"
     for name in ("paper", "smoke"):
-        assert list(restated(base, P._read_yaml(ROOT / "params" / f"{name}.yaml"))) == [], name
+        assert list(restated(base, P.read_yaml(ROOT / "params" / f"{name}.yaml"))) == [], name
 
 
 def _check_profile(p: dict) -> None:
@@ -227,7 +227,7 @@ def test_the_smoke_profile_passes_the_projects_checks_and_resolves_in_dvc(tmp_pa
     p = P.load_profile("smoke", ROOT)
     assert p["profile"].startswith("smoke")
     _check_profile(p)
-    _check_profile(P._read_yaml(ROOT / "params.yaml"))                 # the same checks pass on the default
+    _check_profile(P.read_yaml(ROOT / "params.yaml"))                 # the same checks pass on the default
     shutil.copy(ROOT / "dvc.yaml", tmp_path / "dvc.yaml")
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(p, sort_keys=False))
     from dvc.dependency.param import ParamsDependency
@@ -325,7 +325,7 @@ def test_lada_repro_profile_runs_a_dvc_experiment_with_the_overlay_in_params_yam
 def test_git_info_counts_params_yaml_clean_only_when_it_is_heads_plus_the_named_profile(tmp_path, monkeypatch):
     root = _tiny_project(tmp_path)
     monkeypatch.delenv(P.PROFILE_ENV, raising=False)
-    base = P._read_yaml(root / "params.yaml")
+    base = P.read_yaml(root / "params.yaml")
     target = P.load_profile("tiny", root)
     from dvc.utils.hydra import apply_overrides
     apply_overrides(root / "params.yaml", P.set_param_overrides(base, target))      # as dvc exp run writes it
@@ -340,3 +340,55 @@ def test_git_info_counts_params_yaml_clean_only_when_it_is_heads_plus_the_named_
     (root / "params.yaml").write_text(yaml.safe_dump(target))
     (root / "params" / "tiny.yaml").write_text("profile: tiny\nsteps: 3\nsources: {~b: , +c: data/c}\n# edit\n")
     assert P.git_info(root).dirty is True                                            # the overlay itself edited
+
+
+def test_check_reports_wants_each_table_measured_under_the_profile(tmp_path):
+    """The smoke profile leaves rows and columns not measured ("—"): scripts/check_reports.py still
+    wants every table to hold at least one row measured under the run's profile."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("check_reports", ROOT / "scripts" / "check_reports.py")
+    cr = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cr)
+    head = "### Table 3: ablation\n\n| Model | Source | Goal |\n|:--|:--|--:|\n"
+    measured = "| **LaDA** (ours) | measured · smoke (tiny) · abc1234 · 2026-01-01 | 0.0 (0.0–79.3) |\n"
+    unmeasured = "| **w/o AW** (ours) | — | — |\n"
+    for name, rows, want in [("ok", measured + unmeasured, []), ("dashes", unmeasured, ["all not measured"]),
+                             ("other", measured.replace("smoke (tiny)", "default"), ["does not name the profile", "all not measured"])]:
+        md = tmp_path / f"{name}.md"
+        md.write_text(head + rows)
+        md.with_suffix(".tex").write_text("\\begin{tabular}{l}\\end{tabular}\n")
+        problems: list[str] = []
+        cr._check_table(md, "smoke (tiny)", problems)
+        assert len(problems) == len(want) and all(any(w in p for p in problems) for w in want), (name, problems)
+
+
+def test_lada_tables_reads_only_the_reports_the_dag_writes(tmp_path, monkeypatch):
+    """Reports are git-tracked: under a profile that runs fewer stages (smoke: no no_scl), the
+    default's eval_libero@no_scl.json is still in reports/metrics. `lada tables` leaves out what no
+    stage of dvc.yaml writes, so the ablation table never shows the default's row beside smoke's."""
+    from typer.testing import CliRunner
+
+    from pipeline.cli import app
+
+    def summary(variant: str, profile: str) -> str:
+        block = {"episodes": 2, "successes": 1, "success_rate": 0.5, "ci95": [0.09, 0.91]}
+        return json.dumps({"benchmark": "libero", "variant": variant, "profile": profile, "commit": "0123456",
+                           "dirty": False, "date": "2026-01-01", "per_suite": {"libero_goal": block}})
+    metrics = tmp_path / "reports" / "metrics"
+    metrics.mkdir(parents=True)
+    (metrics / "eval_libero@lada.json").write_text(summary("lada", "smoke (tiny)"))
+    (metrics / "eval_libero@no_scl.json").write_text(summary("no_scl", "default (small-scale)"))
+    (tmp_path / "params.yaml").write_text("profile: smoke (tiny)\nvariants: [lada]\n")
+    (tmp_path / "dvc.yaml").write_text(
+        "stages:\n  eval:\n    foreach: ${variants}\n    do:\n      cmd: 'true'\n"
+        "      metrics:\n        - reports/metrics/eval_libero@${item}.json:\n            cache: false\n")
+    subprocess.run([str(BIN / "dvc"), "init", "-q", "--no-scm"], cwd=tmp_path, check=True)
+    monkeypatch.chdir(tmp_path)
+    for k in ("LADA_ROOT", "LADA_PARENT_RUN_ID", P.OVERLAY_ENV):
+        monkeypatch.delenv(k, raising=False)
+    monkeypatch.setenv("LADA_TRACKING", "0")
+    r = CliRunner().invoke(app, ["tables"])
+    assert r.exit_code == 0, r.output + repr(r.exception)
+    assert "left out 1 file(s) no stage of dvc.yaml writes: eval_libero@no_scl.json" in r.output
+    md = (tmp_path / "reports" / "tables" / "ablation.md").read_text()
+    assert "default (small-scale)" not in md and "measured · smoke (tiny) ·" in md

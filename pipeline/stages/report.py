@@ -18,29 +18,59 @@ def tables(
     out: Path = typer.Option(Path("reports"), help="writes <out>/tables/*.{md,tex} and <out>/figures/*.png"),
     variants: Optional[list[str]] = typer.Option(None, help="variant rows, in order (default: params 'variants')"),
 ) -> None:
-    """Tables 1-3 (Markdown + LaTeX, our measured rows beside the paper's reported rows) and the figures."""
+    """Tables 1-3 (Markdown + LaTeX, our measured rows beside the paper's reported rows) and the figures.
+
+    In a DVC project only the summaries and curves that a stage of dvc.yaml writes are read: a file
+    under the project that no stage declares (a git-tracked report of a stage another profile runs
+    and this one does not, e.g. the default's ``eval_libero@no_scl.json`` under the smoke profile)
+    is left out and named, so a table never mixes two profiles' measurements."""
     from lada import report as Rp
     from pipeline import tracking
     from pipeline.params import load_params, repo_root
 
-    params = load_params() if (repo_root() / "params.yaml").exists() else {}
+    root = repo_root()
+    params = load_params() if (root / "params.yaml").exists() else {}
     vs = tuple(variants or params.get("variants") or Rp.DEFAULT_VARIANTS)
     # Table 2's measured rows: the variants the DAG evaluates on MimicGen (params mimicgen_variants)
     per_table = {"mimicgen": tuple(params["mimicgen_variants"])} if params.get("mimicgen_variants") and not variants else None
     with tracking.stage_run("tables", None, params, keys=[]) as run:
         metrics = Rp.load_metrics(metrics_dir) if metrics_dir.exists() else []
+        csvs = sorted(curves_dir.glob("*.csv")) if curves_dir.exists() else []
+        written_by_dag = _written_by_stages(root)
+        left_out = [Path(m["_file"]) for m in metrics if not written_by_dag(Path(m["_file"]))]
+        left_out += [c for c in csvs if not written_by_dag(c)]
+        metrics = [m for m in metrics if written_by_dag(Path(m["_file"]))]
+        csvs = [c for c in csvs if written_by_dag(c)]
         written = Rp.write_tables(metrics, out, vs, per_table)
         figs = out / "figures"
         written.append(Rp.plot_generalization(metrics, figs / "generalization.png"))
         written.append(Rp.plot_mimicgen_multitask(metrics, figs / "mimicgen_multitask.png"))
         by_stage: dict[str, dict[str, dict]] = {}
-        for csv in sorted(curves_dir.glob("*.csv")) if curves_dir.exists() else []:
+        for csv in csvs:
             by_stage.setdefault(csv.stem.split("@")[0], {})[csv.stem] = Rp.read_curve(csv)
         for stage, curves in by_stage.items():
             written.append(Rp.plot_curves(curves, figs / f"curves_{stage}.png", stage=stage))
         for p in written:
             run.log_artifact(p, "tables" if p.suffix in (".md", ".tex") else "figures")
+    if left_out:
+        typer.echo(f"left out {len(left_out)} file(s) no stage of dvc.yaml writes: " + ", ".join(p.name for p in left_out))
     typer.echo(f"{len(metrics)} summaries -> " + ", ".join(str(p) for p in written))
+
+
+def _written_by_stages(root: Path):
+    """``path -> bool``: whether a stage of ``<root>/dvc.yaml`` (as DVC resolves it against this
+    params.yaml) declares the file as an output. Files outside the project, and every file where
+    there is no dvc.yaml, count as written."""
+    if not (root / "dvc.yaml").is_file():
+        return lambda path: True
+    from pipeline.dvcfile import load_stages
+    declared = {(root / st.wdir / o.path).resolve() for st in load_stages(root / "dvc.yaml").values() for o in st.outs}
+    top = root.resolve()
+
+    def written(path: Path) -> bool:
+        p = path.resolve()
+        return p in declared or top not in p.parents
+    return written
 
 
 def serve(
@@ -135,17 +165,16 @@ def profile_experiment(root: Path, profile: str, targets: Optional[list[str]] = 
 
     from pipeline import tracking
     from pipeline.dvcfile import tool_env
-    from pipeline.params import (OVERLAY_ENV, PARAMS_FILE, PROFILE_ENV, _read_yaml, _rel, apply_overlay,
-                                 check_overrides_with_dvc, profile_applied, profile_path,
-                                 set_param_overrides)
+    from pipeline.params import (OVERLAY_ENV, PARAMS_FILE, PROFILE_ENV, apply_overlay, check_overrides_with_dvc,
+                                 profile_applied, profile_path, read_yaml, relative_to_root, set_param_overrides)
 
     path = profile_path(profile, root)
-    rel = _rel(path, root)
-    current = _read_yaml(root / PARAMS_FILE)
+    rel = relative_to_root(path, root)
+    current = read_yaml(root / PARAMS_FILE)
     if not Path(rel).is_absolute() and profile_applied(root, rel):
         target = current
     else:
-        target = apply_overlay(current, _read_yaml(path), rel)
+        target = apply_overlay(current, read_yaml(path), rel)
     overrides = set_param_overrides(current, target)
     check_overrides_with_dvc(root / PARAMS_FILE, overrides, target)
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
