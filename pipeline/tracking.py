@@ -240,7 +240,8 @@ class StageRun:
         The checkpoint stays where DVC caches it (a fine-tuned tiny model is 36 MB, a ViT-L/14 one
         ~1.7 GB; a copy per run would double the disk a study takes), so it is an *external*
         LoggedModel: the experiment's Models tab lists it with its source run, ``params`` (flattened),
-        ``metrics`` (numeric leaves) and tags naming the file, its sha256 and how to use it (``load``,
+        ``metrics`` (numeric leaves; MLflow also records them on the source run, so pass the
+        run's own keys, e.g. ``{"heldout": ...}``) and tags naming the file, its sha256 and how to use it (``load``,
         default: ``lada.policy.load_policy(<path>)``, which rebuilds a fine-tuned policy). Returns the model id (None when tracking is off)."""
         p = Path(path)
         if not p.is_file():

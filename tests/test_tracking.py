@@ -162,7 +162,8 @@ def test_two_stage_pipeline_against_a_real_mlflow_server(tmp_path, monkeypatch):
                 ckpt = tmp_path / "models" / "model.pt"
                 ckpt.parent.mkdir()
                 ckpt.write_bytes(b"weights" * 100)
-                model_id = run2.log_checkpoint(ckpt, "lada-libero", metrics={"heldout": {"l1": 0.25}},
+                # the model's metrics are the run's own keys (a second point of each, no new names)
+                model_id = run2.log_checkpoint(ckpt, "lada-libero", metrics=eval_metrics,
                                                params={"model": {"chunk": 8}}, model_type="lada-finetune")
         assert T.PARENT_ENV not in os.environ
 
@@ -207,7 +208,7 @@ def test_two_stage_pipeline_against_a_real_mlflow_server(tmp_path, monkeypatch):
         assert model.name == "lada-libero" and model.source_run_id == run2.run_id
         assert model.tags["lada.checkpoint.sha256"] == hashlib.sha256(b"weights" * 100).hexdigest()
         assert model.tags["lada.checkpoint"] == str(ckpt) and model.params == {"model.chunk": "8"}
-        assert {m.key: m.value for m in model.metrics} == {"heldout.l1": 0.25}
+        assert {m.key: m.value for m in model.metrics} == T.numeric_items(eval_metrics)
         assert not list((tmp_path / "art").rglob("model.pt"))
     finally:
         _stop(server)

@@ -279,7 +279,7 @@ def test_stages_train_from_frames_directories(tmp_path):
     model = found["finetune-no_aw-fix"]
     assert model.tags["lada.checkpoint"] == str(tmp_path / "ft" / "model.pt")
     assert model.params["model.chunk"] == "3" and "pretrain-no_aw" in found
-    assert {m.key for m in model.metrics} >= {"l1", "l1_mean_action"}
+    assert {m.key for m in model.metrics} >= {"heldout.l1", "heldout.l1_mean_action"}   # the run's keys
     # resuming the finished run with the same params is a no-op that re-evaluates
     stage.finetune(variant="no_aw", benchmark="fix", params=tmp_path / "params.yaml", pretrained=tmp_path / "pre" / "model.pt",
                    out=tmp_path / "ft", metrics=tmp_path / "m" / "ft2.json", curves=None, resume=True, log_every=1)

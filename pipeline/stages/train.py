@@ -144,7 +144,7 @@ def pretrain(
                      resume=mode)
         if tr is not None:
             tr.log_metrics_json(metrics, result)
-            tr.log_checkpoint(out / "model.pt", f"pretrain-{variant}", result.get("heldout"), cfg.to_dict(),
+            tr.log_checkpoint(out / "model.pt", f"pretrain-{variant}", {"heldout": result.get("heldout")}, cfg.to_dict(),
                               model_type="lada-pretrain", load=f"lada finetune --pretrained {out / 'model.pt'}")
 
 
@@ -208,7 +208,7 @@ def _finetune_one(p: dict[str, Any], cfg: Any, name: str, out: Optional[Path], m
                      resume=resume)
         if tr is not None:
             tr.log_metrics_json(metrics, result)
-            tr.log_checkpoint(out / "model.pt", f"finetune-{name}", result.get("heldout"), cfg.to_dict(),
+            tr.log_checkpoint(out / "model.pt", f"finetune-{name}", {"heldout": result.get("heldout")}, cfg.to_dict(),
                               model_type="lada-finetune")
 
 
