@@ -178,13 +178,14 @@ class StageRun:
             self._mlflow_client = _client(self.uri)
         return self._mlflow_client
 
-    def _metrics(self, metrics: Mapping[str, Any], step: int | None) -> tuple[dict[str, float], list[Any]]:
+    def _metrics(self, metrics: Mapping[str, Any], step: int | None,
+                 model_id: str | None = None) -> tuple[dict[str, float], list[Any]]:
         vals = numeric_items(metrics)
         if self.run_id is None:
             return vals, []
         from mlflow.entities import Metric
         ts = int(time.time() * 1000)
-        return vals, [Metric(k, v if math.isfinite(v) else float("nan"), ts, int(step or 0))
+        return vals, [Metric(k, v if math.isfinite(v) else float("nan"), ts, int(step or 0), model_id=model_id)
                       for k, v in vals.items()]
 
     def _send(self, ms: list[Any]) -> None:
@@ -253,18 +254,11 @@ class StageRun:
         tags = {"lada.checkpoint": str(p), "lada.checkpoint.sha256": file_sha256(p),
                 "lada.checkpoint.bytes": str(p.stat().st_size),
                 "lada.load": load or f"lada.policy.load_policy({str(p)!r})"}
-        flat = {_key(k): (v if isinstance(v, str) else json.dumps(v, default=str))[:_PARAM_VALUE_MAX]
-                for k, v in flatten(params or {}).items()}
+        flat = {_key(k): _param_value(v) for k, v in flatten(params or {}).items()}
         run = self.client().get_run(self.run_id)
         model = mlflow.create_external_model(name=name, source_run_id=self.run_id, tags=tags, params=flat,
                                              model_type=model_type, experiment_id=run.info.experiment_id)
-        vals = numeric_items(metrics or {})
-        if vals:
-            from mlflow.entities import Metric
-            ts = int(time.time() * 1000)
-            ms = [Metric(k, v if math.isfinite(v) else float("nan"), ts, 0, model_id=model.model_id)
-                  for k, v in vals.items()]
-            self._send(ms)
+        self._send(self._metrics(metrics or {}, 0, model.model_id)[1])
         return model.model_id
 
     def write_outputs(self) -> None:
@@ -409,11 +403,14 @@ def close_stale_runs(uri: str, experiment_id: str, name: str) -> list[str]:
     return stale
 
 
+def _param_value(v: Any) -> str:
+    """A params leaf as MLflow stores it: strings as they are, anything else as JSON, cut to MLflow's limit."""
+    return (v if isinstance(v, str) else json.dumps(v, default=str))[:_PARAM_VALUE_MAX]
+
+
 def _log_params(run: StageRun, params: Mapping[str, Any]) -> None:
     from mlflow.entities import Param
-    flat = flatten(params)
-    ps = [Param(_key(k), (v if isinstance(v, str) else json.dumps(v, default=str))[:_PARAM_VALUE_MAX])
-          for k, v in flat.items()]
+    ps = [Param(_key(k), _param_value(v)) for k, v in flatten(params).items()]
     client = run.client()
     for i in range(0, len(ps), _BATCH):
         client.log_batch(run.run_id, params=ps[i:i + _BATCH])

@@ -82,8 +82,9 @@ def evaluate(objective: PretrainObjective, data: Any, cfg: PretrainConfig, batch
         if class_text is None:
             logits = model.primitive_logits(A)
             pred = {n: v.argmax(1).cpu() for n, v in logits.items()}
-            contrastive += torch.tensor(_contrastive_sums(objective, A, batch, y))
-            reference += _heads_reference_sum(objective, logits, y)
+            S = objective.targets(*(y[n].to(A.device) for n in PRIMITIVES))         # (n, n), for both sums
+            contrastive += torch.tensor(_contrastive_sums(objective, A, batch, S))
+            reference += _heads_reference_sum(objective, logits, S)
         else:
             from lada.baselines.clip_rt import decode
             from lada.primitives import decompose
@@ -136,10 +137,9 @@ def evaluate(objective: PretrainObjective, data: Any, cfg: PretrainConfig, batch
 
 
 def _contrastive_sums(objective: PretrainObjective, A: torch.Tensor, batch: dict[str, Any],
-                      y: dict[str, torch.Tensor]) -> list[float]:
+                      S: torch.Tensor) -> list[float]:
     """One held-out batch of a LaDA variant -> per-row sums (L_a, H, ln N, L_m, H, ln N) of its
-    two contrastive paths against its own targets (soft S, or hard for no_scl)."""
-    S = objective.targets(*(y[n].to(A.device) for n in PRIMITIVES))             # (n, n)
+    two contrastive paths against its own targets S (n, n) (soft S, or hard for no_scl)."""
     P = at_least_fp32(objective.model.encode_descriptions(batch["description"]))  # (n, E)
     H = float(target_entropy_rows(S).sum())
     log_n = len(A) * float(np.log(len(A)))
@@ -149,17 +149,17 @@ def _contrastive_sums(objective: PretrainObjective, A: torch.Tensor, batch: dict
 
 
 def _heads_reference_sum(objective: PretrainObjective, logits: dict[str, torch.Tensor],
-                         y: dict[str, torch.Tensor]) -> float:
+                         S: torch.Tensor) -> float:
     """One held-out batch -> the per-row sum of ``-Σ_j q_ij log q̂_ij``: the contrastive loss of a
     model whose similarities were exactly what its own primitive heads predict (q̂ = the rows of
-    :func:`lada.soft_labels.expected_label_matrix`, normalised), against the true targets q.
+    :func:`lada.soft_labels.expected_label_matrix`, normalised), against the true targets q (the rows of S).
     Its excess says how much of the learnable part is within reach of what the embedding knows
     about an unseen frame's primitives, measured through the heads."""
     from lada.soft_labels import expected_label_matrix
     probs = [torch.softmax(at_least_fp32(logits[n]), dim=1) for n in PRIMITIVES]
     weights = objective.soft_weights if objective.variant_spec.soft_labels else None
     q_hat = normalise_rows(expected_label_matrix(probs, weights))
-    q = normalise_rows(objective.targets(*(y[n].to(q_hat.device) for n in PRIMITIVES)).to(q_hat.dtype))
+    q = normalise_rows(S.to(q_hat.dtype))
     return float(-(q * torch.log(q_hat.clamp_min(1e-30))).sum())
 
 
