@@ -34,7 +34,8 @@ render:                          # lada.sim.render.RenderConfig; paper: both tru
 
 # ---- data ------------------------------------------------------------------------------------------
 demos:                           # `lada demos` per corpus: scripted experts, recorded then rendered
-  workers: 2
+  workers: 1                     # one process a stage: `lada repro` runs two stages side by side on the
+                                 # 2-core machine, one core each (pipeline/scheduler.py)
   frame_stride: 1
   image_encoding: jpeg
   corpora:                       # suite -> tasks and demonstration attempts per task
@@ -95,7 +96,7 @@ pretrain:                        # lada.train.PretrainConfig; corpus = libero_90
     ThreePieceAssembly_D0: data/labelled/ThreePieceAssembly_D0
     ThreePieceAssembly_D1: data/labelled/ThreePieceAssembly_D1
   heldout_fraction: 0.15
-  threads: 2                     # as finetune.threads (pretraining: 1.32x with 2 threads)
+  threads: 1                     # as finetune.threads
   batch_size: 32
   steps: 300                     # LaDA held-out translation accuracy in one 400-step run: 0.16 at step
                                  # 200, 0.24 at 300, 0.27 at 400 (majority 0.094); 200 steps ended at 0.18
@@ -110,9 +111,9 @@ pretrain:                        # lada.train.PretrainConfig; corpus = libero_90
 
 finetune:                        # lada.train.FinetuneConfig, one entry per fine-tuning benchmark
   heldout_fraction: 0.1          # episodes held out (by a hash of the episode id) for the L1 diagnostics
-  threads: 2                     # torch/BLAS threads: dvc repro runs one stage at a time, and on the idle
-                                 # 2-core machine 2 threads ran 1.39-1.42x the samples/s of 1
-                                 # (python benchmarks/train.py --threads 1,2); 1 when trainings share it
+  threads: 1                     # torch/BLAS threads: 2 threads ran only 1.39-1.42x the samples/s of 1 on
+                                 # the 2-core machine (python benchmarks/train.py --threads 1,2), so
+                                 # `lada repro` runs two one-thread stages at once, one core each
   batch_size: 32
   steps: 600                     # default for benchmarks that set none
   eval_every: 500
@@ -193,15 +194,15 @@ eval:                            # protocols of DESIGN.md; fewer tasks and trial
     suites: [libero_spatial, libero_object, libero_goal, libero_10]
     tasks: {libero_spatial: [2], libero_object: [0], libero_goal: [1], libero_10: [5]}  # paper: all 10
     trials: 20                   # official init states per task (paper: 50); every variant the same 20
-    workers: 2
-    envs_per_worker: 2             # envs a worker steps in lockstep, policy queries batched (1: one env a
-                                 # worker); python benchmarks/rollout.py --only batched
+    workers: 1                   # one process a stage, its core's (`lada repro` runs two stages at once)
+    envs_per_worker: 4           # envs a worker steps in lockstep, policy queries batched (1: one env a
+                                 # worker; 4 vs 1: 2.7x episodes/s, python benchmarks/rollout.py --only batched)
     videos_per_task: 1
   mimicgen:
     suites: [Stack_D0, StackThree_D0, Threading_D0]   # the multi-task study's three (paper: all nine)
     trials: 7                    # saved init states per variant: 21 episodes a model (paper: 50 each)
-    workers: 2
-    envs_per_worker: 2
+    workers: 1
+    envs_per_worker: 4
     videos_per_task: 0
 
 generalization:                  # LIBERO-Goal (paper §4.3); the held-out instruction lists are frozen here

@@ -125,6 +125,33 @@ def upstream(stages: Mapping[str, Stage], name: str) -> set[str]:
     return ups
 
 
+def topological(stages: dict[str, Stage], names: list[str]) -> list[str]:
+    """``names`` ordered so that every stage comes after its upstream stages among them."""
+    chosen, order, seen = set(names), [], set()
+
+    def visit(n: str) -> None:
+        if n in seen:
+            return
+        seen.add(n)
+        for u in sorted(upstream(stages, n)):
+            if u in chosen:
+                visit(u)
+        order.append(n)
+
+    for n in names:
+        visit(n)
+    return order
+
+
+def downstream_closure(stages: dict[str, Stage], names: list[str], roots: set[str]) -> set[str]:
+    """``roots`` plus every stage in ``names`` downstream of one of them."""
+    out = set(roots)
+    for n in topological(stages, names):
+        if upstream(stages, n) & out:
+            out.add(n)
+    return out
+
+
 # ---------------------------------------------------------------- running dvc
 
 def tail(text: str, n: int = 3000) -> str:

@@ -35,7 +35,8 @@ from prefect.futures import wait
 from prefect.task_runners import ProcessPoolTaskRunner
 
 from lada.variants import VARIANT_NAMES
-from pipeline.dvcfile import Stage, load_stages, repro_under_parent, run_dvc, stale_stages, tail, tool_env, upstream
+from pipeline.dvcfile import (Stage, downstream_closure, load_stages, repro_under_parent, run_dvc, stale_stages, tail,
+                              tool_env, topological, upstream)
 from pipeline.params import load_params
 
 DEFAULT_VARIANTS = list(VARIANT_NAMES)          # the registry's (lada.variants)
@@ -140,32 +141,6 @@ def _submit_plan(stages: dict[str, Stage], plan: list[str], root: Path, env: dic
     return futures
 
 
-def _topological(stages: dict[str, Stage], names: list[str]) -> list[str]:
-    chosen, order, seen = set(names), [], set()
-
-    def visit(n: str) -> None:
-        if n in seen:
-            return
-        seen.add(n)
-        for u in sorted(upstream(stages, n)):
-            if u in chosen:
-                visit(u)
-        order.append(n)
-
-    for n in names:
-        visit(n)
-    return order
-
-
-def _closure_downstream(stages: dict[str, Stage], names: list[str], roots: set[str]) -> set[str]:
-    """``roots`` plus every stage in ``names`` downstream of one of them."""
-    out = set(roots)
-    for n in _topological(stages, names):
-        if upstream(stages, n) & out:
-            out.add(n)
-    return out
-
-
 def _snapshot_metrics(root: Path, stages: dict[str, Stage], names: list[str], seed: int) -> None:
     """Keep an extra seed's metrics files (``reports/seeds/<seed>/<path>``) before the next seed overwrites them."""
     for n in names:
@@ -207,7 +182,7 @@ def ablations(variants: list[str] | None = None, benchmarks: list[str] | None = 
     if missing:
         raise KeyError(f"{root / 'dvc.yaml'} has no stage(s) {missing} (params finetune_runs and "
                        f"<benchmark>_variants list what the DAG runs); it defines {sorted(stages)}")
-    plan = _topological(stages, names)
+    plan = topological(stages, names)
     outside = sorted(set().union(*(upstream(stages, n) for n in plan)) - set(plan))
     env: dict[str, str] = {"LADA_ROOT": str(root)}
     if params_file:
@@ -233,7 +208,7 @@ def ablations(variants: list[str] | None = None, benchmarks: list[str] | None = 
             for f in futs.values():
                 f.result()
             _snapshot_metrics(root, stages, plan, seed)
-        todo = set(plan) if force or extra_seeds else _closure_downstream(stages, plan, stale_stages(root, plan))
+        todo = set(plan) if force or extra_seeds else downstream_closure(stages, plan, stale_stages(root, plan))
         run_plan = [n for n in plan if n in todo]
         logger.info("running %s; up to date: %s", run_plan, [n for n in plan if n not in todo])
         futs = _submit_plan(stages, run_plan, root, env)

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from toy_repo import git_dvc_init
 
 from pipeline.dvcfile import load_stages, upstream
 
@@ -59,12 +60,7 @@ def _toy_project(root: Path, markers: Path) -> None:
     root.mkdir(parents=True, exist_ok=True)
     (root / "params.yaml").write_text(yaml.safe_dump(PARAMS))
     (root / "dvc.yaml").write_text(yaml.safe_dump(_dvc_yaml(_crash_once(markers)), sort_keys=False, width=1000))
-    env = {**os.environ, "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t",
-           "GIT_COMMITTER_EMAIL": "t@t"}
-    for cmd in (["git", "init", "-q"], [str(BIN / "dvc"), "init", "-q"],
-                [str(BIN / "dvc"), "config", "core.analytics", "false"],
-                ["git", "add", "-A"], ["git", "commit", "-qm", "toy"]):
-        subprocess.run(cmd, cwd=root, check=True, env=env, capture_output=True)
+    git_dvc_init(root)
 
 
 def test_stages_and_their_dag_from_dvcs_index(tmp_path):
@@ -97,18 +93,19 @@ def test_an_overlay_resolves_its_own_stage_set_and_values(tmp_path):
 
 
 def test_ablation_plan_order_and_downstream_closure(tmp_path):
-    from pipeline.flows import _closure_downstream, _topological, stage_names
+    from pipeline.dvcfile import downstream_closure, topological
+    from pipeline.flows import stage_names
     root = tmp_path / "proj"
     _toy_project(root, tmp_path / "markers")
     stages = load_stages(root / "dvc.yaml", PARAMS)
     names = stage_names(["lada", "no_aw"], ["libero", "mimicgen"])
     assert len(names) == 2 + 4 + 4 and set(names) <= set(stages)
-    plan = _topological(stages, list(reversed(names)))
+    plan = topological(stages, list(reversed(names)))
     for n in plan:                       # every stage after its upstream stages
         assert all(plan.index(u) < plan.index(n) for u in upstream(stages, n) if u in plan), n
-    assert _closure_downstream(stages, plan, {"pretrain@no_aw"}) == {
+    assert downstream_closure(stages, plan, {"pretrain@no_aw"}) == {
         "pretrain@no_aw", "finetune@no_aw-libero", "finetune@no_aw-mimicgen", "eval_libero@no_aw", "eval_mimicgen@no_aw"}
-    assert _closure_downstream(stages, plan, {"eval_libero@lada"}) == {"eval_libero@lada"}
+    assert downstream_closure(stages, plan, {"eval_libero@lada"}) == {"eval_libero@lada"}
 
 
 def test_prune_lock_drops_only_stages_dvc_yaml_no_longer_defines(tmp_path):

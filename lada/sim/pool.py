@@ -216,6 +216,15 @@ class Runner:
             self.on_done(job, rec)
 
 
+def available_cores() -> int:
+    """The cores this process may use: its CPU affinity (``taskset``, a container's cpuset, or
+    ``lada repro`` running two stages side by side, one core each), else the machine's count."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:                          # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
 def _split_threads(threads: int) -> None:
     """Give this worker ``threads`` CPU threads for rendering and the policy.
 
@@ -306,7 +315,7 @@ def run_pool(factories: dict[str, Callable[[], Policy]], jobs: list[tuple], work
     inflight: dict[int, set[tuple]] = {}
     by_key = {job_key(j): j for j in jobs}
     next_id = 0
-    threads = max(1, (os.cpu_count() or 1) // workers)
+    threads = max(1, available_cores() // workers)
 
     def spawn() -> None:
         nonlocal next_id

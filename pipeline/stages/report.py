@@ -1,6 +1,7 @@
 """`lada tables` (the paper's tables and figures from reports/metrics), `lada serve` (the Prefect
 deployments ``ablations/ablations`` and ``repro/repro`` on a local Prefect server) and `lada repro`
-(`dvc repro` grouped under one MLflow parent run; ``--profile``: a profile's `dvc exp run`)."""
+(the DAG's stale stages, several at once, under one MLflow parent run: :mod:`pipeline.scheduler`;
+``--jobs 1``: `dvc repro` itself; ``--profile``: a profile's `dvc exp run`)."""
 
 from __future__ import annotations
 
@@ -109,21 +110,35 @@ def repro(
         "values into params.yaml; an interrupted run resumes with the same command) instead of a temporary copy"),
     name: Optional[str] = typer.Option(None, "--name", help="with --profile: the DVC experiment's name "
                                        "(default: <profile>-<UTC date>-<time>)"),
+    jobs: int = typer.Option(0, "--jobs", "-j", help="stages run at once (0: one per core this process may use); "
+                             "1: plain `dvc repro`. Not with --profile (`dvc exp run` runs one at a time)"),
 ) -> None:
-    """`dvc repro` under one MLflow parent run, so every stage run of this repro is grouped (no Prefect needed).
-    With --profile: the profile's experiment, `dvc exp run`, under the same parent run."""
+    """Reproduce the DAG under one MLflow parent run, so every stage run of this repro is grouped (no Prefect
+    needed): the stale stages of dvc.yaml, several at once, each `dvc commit`-ed when it ends
+    (pipeline.scheduler); with --jobs 1, `dvc repro` itself. With --profile: the profile's experiment,
+    `dvc exp run`, under the same parent run."""
     from pipeline.params import repo_root
+    if jobs < 0:
+        typer.echo(f"lada repro: --jobs must be >= 0, got {jobs}", err=True)
+        raise typer.Exit(2)
     if profile is None:
         if workspace or name:
             typer.echo("lada repro: --workspace and --name go with --profile", err=True)
             raise typer.Exit(2)
+        from pipeline import scheduler
         from pipeline.dvcfile import repro_under_parent
         try:
-            repro_under_parent(repo_root(), targets, force, capture=False)
-        except RuntimeError as e:
+            if jobs == 1:
+                repro_under_parent(repo_root(), targets, force, capture=False)
+            else:
+                scheduler.repro(repo_root(), targets, force, jobs or None, echo=lambda line: typer.echo(line))
+        except (RuntimeError, KeyError) as e:
             typer.echo(str(e), err=True)
             raise typer.Exit(1) from None
         return
+    if jobs > 1:
+        typer.echo("lada repro: --jobs goes without --profile (`dvc exp run` runs one stage at a time)", err=True)
+        raise typer.Exit(2)
     try:
         plan = profile_experiment(repo_root(), profile, targets, force, workspace, name)
     except (ValueError, FileNotFoundError) as e:
