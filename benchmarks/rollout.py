@@ -3,7 +3,8 @@
 1. evaluator (constant policy, in-process) vs a bare ``env.step`` loop with the same renders (target >= 0.9)
 2. render on query with K=8 vs rendering every step (target >= 4x), beside the bound that a step's and a
    frame's cost put on it
-3. our control step vs robosuite's ``env.step`` (the same simulation, bit for bit; no target)
+3. our control step vs robosuite's ``env.step`` (the same simulation, bit for bit; no target), beside
+   our previous control step, in ms a step; ``--only step`` measures this alone, on LIBERO and MimicGen
 4. 2 workers vs 1, episodes per second including worker start-up (target >= 1.7x; needs 2 idle cores),
    with the evaluator's default thread split and with one thread per worker
 5. batched evaluation: a LaDA policy (the default tiny model; a fixed random init, or --checkpoint)
@@ -13,6 +14,7 @@
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/rollout.py [--episodes 4] [--max-steps 40]
     MUJOCO_GL=egl .venv/bin/python benchmarks/rollout.py --only batched [--workers 0] [--envs 4]
+    MUJOCO_GL=egl .venv/bin/python benchmarks/rollout.py --only step [--step-rounds 6] [--step-steps 60]
 """
 
 from __future__ import annotations
@@ -47,20 +49,61 @@ def bare_loop(env, task, episodes: int, max_steps: int, render_every: int) -> tu
     return time.perf_counter() - t0, steps, renders
 
 
-def step_speedup(env, task, rounds: int, steps: int) -> float:
-    """robosuite's own ``env.step`` vs ours (``_step_raw``, the same simulation less the redundant
-    forward and the observables), in alternating rounds from the same init states -> time ratio."""
-    wait = np.asarray(task.protocol.wait_action, dtype=np.float64)
-    t = {"robosuite": 0.0, "ours": 0.0}
+def step_timings(env, task, rounds: int, steps: int) -> dict[str, float]:
+    """robosuite's own ``env.step``, our previous control step (``_step_raw(two_phase=False)``: one
+    forward fewer than robosuite's per substep) and ours (``mj_step1``/``mj_step2`` around the
+    controller), each ``_step_raw`` followed by ``success()`` as ``env.step`` has it. Each round
+    replays one expert episode's actions from one init state under all three (their order rotated
+    round by round: this machine drifts), and asserts their states identical -> ms a control step
+    of each and the ratios."""
+    from lada.sim.base import make_expert
+
+    expert = make_expert(task)
+    variants = {"robosuite": env.raw.step,
+                "previous": lambda a: (env._step_raw(a, two_phase=False), env.success()),
+                "ours": lambda a: (env._step_raw(a), env.success())}
+    t = dict.fromkeys(variants, 0.0)
     for r in range(rounds):
-        for which in t:
+        env.reset(r)
+        expert.reset(env)
+        actions = []
+        for _ in range(steps):
+            actions.append(np.asarray(expert.act(env), dtype=np.float64))
+            env.step(actions[-1])
+        states = {}
+        order = list(variants)[r % 3:] + list(variants)[:r % 3]
+        for which in order:
+            step = variants[which]
             env.reset(r)
-            step = env.raw.step if which == "robosuite" else env.step
-            t0 = time.perf_counter()
-            for _ in range(steps):
-                step(wait)
-            t[which] += time.perf_counter() - t0
-    return t["robosuite"] / t["ours"]
+            states[which] = []
+            for a in actions:
+                t0 = time.perf_counter()
+                step(a)
+                t[which] += time.perf_counter() - t0
+                states[which].append(env.get_state())
+        for which in ("previous", "ours"):
+            assert np.array_equal(states[which], states["robosuite"]), f"{task.suite}: {which} != robosuite"
+    res = {f"{which}_step_ms": 1e3 * v / (rounds * steps) for which, v in t.items()}
+    res["step_speedup"] = t["robosuite"] / t["ours"]              # our control step vs robosuite's env.step
+    res["previous_step_speedup"] = t["robosuite"] / t["previous"]
+    res["ours_vs_previous"] = t["previous"] / t["ours"]
+    return res
+
+
+def step_only(args) -> dict[str, float]:
+    """``step_timings`` on a LIBERO and a MimicGen scene (no renders, no workers)."""
+    from lada.sim.base import get_suite, make_env
+
+    res: dict[str, float] = {}
+    for suite in ("libero_object", "Stack_D0"):
+        task = get_suite(suite)[0]
+        env = make_env(task)
+        try:
+            res.update({f"{suite}_{k}": v for k, v in step_timings(env, task, args.step_rounds,
+                                                                   args.step_steps).items()})
+        finally:
+            env.close()
+    return res
 
 
 def step_and_frame_ms(env, task, rounds: int = 5) -> tuple[float, float]:
@@ -142,7 +185,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--episodes", type=int, default=4)
     ap.add_argument("--max-steps", type=int, default=40)
-    ap.add_argument("--only", choices=("all", "batched"), default="all")
+    ap.add_argument("--only", choices=("all", "batched", "step"), default="all")
     ap.add_argument("--workers", type=int, default=0, help="batched section: worker processes (0: in this "
                     "process, envs built before the timing; >0: a pool, start-up and env builds included)")
     ap.add_argument("--envs", type=int, default=4, help="batched section: envs per worker")
@@ -151,7 +194,15 @@ def main() -> None:
     ap.add_argument("--batch-max-steps", type=int, default=160, help="batched section: steps an episode")
     ap.add_argument("--checkpoint", default=None, help="batched section: a fine-tuned checkpoint (default: "
                     "the tiny model at a fixed random init)")
+    ap.add_argument("--step-rounds", type=int, default=6, help="step section: init states (one expert episode each)")
+    ap.add_argument("--step-steps", type=int, default=60, help="step section: control steps an episode")
     args = ap.parse_args()
+    if args.only == "step":
+        res = step_only(args)
+        res["cpu_count"] = os.cpu_count() or 0
+        res["load_avg_1min"] = os.getloadavg()[0]
+        print(json.dumps({k: round(v, 3) for k, v in res.items()}, indent=1))
+        return
     if args.only == "batched":
         res = batched(args)
         res["cpu_count"] = os.cpu_count() or 0
@@ -188,7 +239,7 @@ def main() -> None:
             t_query += bare_loop(env, task, 1, args.max_steps, 8)[0]
         res["render_on_query_speedup"] = t_every / t_query
         res["render_every_step_renders_per_s"] = renders_e / t_every
-        res["fast_step_speedup"] = step_speedup(env, task, rounds=6, steps=40)
+        res.update(step_timings(env, task, args.step_rounds, args.step_steps))
         res["step_ms"], res["frame_ms"] = step_and_frame_ms(env, task)
         res["render_on_query_bound"] = (res["step_ms"] + res["frame_ms"]) / (res["step_ms"] + res["frame_ms"] / 8)
         # Worker scaling, twice. (a) The evaluator's default split of the cores: one worker gets

@@ -1,6 +1,7 @@
 """RobosuiteSceneMixin._step_raw, the control step every LIBERO and MimicGen env takes: it leaves out
-robosuite's redundant forward and its unused observables, so it must simulate exactly what
-robosuite's own ``env.step`` does, through resets, init states and scripted experts' contacts."""
+robosuite's redundant forwards (mj_step1/mj_step2 around the controller) and its unused observables,
+so it must simulate exactly what robosuite's own ``env.step`` does, through resets, init states and
+scripted experts' contacts, and keep robosuite's order for an RK4 model."""
 
 from __future__ import annotations
 
@@ -14,9 +15,13 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from lada.sim.base import get_suite, make_env, make_expert  # noqa: E402
 
 
-def _episode(env, expert, init: int, steps: int, robosuite_step: bool) -> tuple[np.ndarray, list[bool]]:
-    """Reset to ``init`` and run the expert ``steps`` steps -> (states (T, S), done flags)."""
+def _episode(env, expert, init: int, steps: int, robosuite_step: bool,
+             integrator: int | None = None) -> tuple[np.ndarray, list[bool]]:
+    """Reset to ``init`` (then set ``integrator``, if given) and run the expert ``steps`` steps
+    -> (states (T, S), done flags)."""
     env.reset(init)
+    if integrator is not None:
+        env.sim.model._model.opt.integrator = integrator
     expert.reset(env)
     states, dones = [], []
     for _ in range(steps):
@@ -42,5 +47,21 @@ def test_our_step_simulates_exactly_what_robosuites_step_does(suite, steps):
             np.testing.assert_array_equal(ours, theirs)
             assert done_ours == done_theirs
             assert np.abs(ours[-1] - ours[0]).max() > 1e-3          # the expert did move the scene
+        assert "forward" not in vars(env.sim)       # the controller's no-op forward is gone after a step
+    finally:
+        env.close()
+
+
+def test_an_rk4_model_keeps_robosuites_order():
+    """mj_step2 integrates RK4 with Euler, so an RK4 model must take the old loop, not the split."""
+    import mujoco
+
+    task = get_suite("Stack_D0")[0]
+    env, expert = make_env(task), make_expert(task)
+    rk4 = int(mujoco.mjtIntegrator.mjINT_RK4)
+    try:
+        ours, _ = _episode(env, expert, 0, 30, robosuite_step=False, integrator=rk4)
+        theirs, _ = _episode(env, expert, 0, 30, robosuite_step=True, integrator=rk4)
+        np.testing.assert_array_equal(ours, theirs)
     finally:
         env.close()

@@ -6,9 +6,27 @@ from __future__ import annotations
 
 import contextlib
 
+import mujoco
 import numpy as np
 
 from lada.sim.render import set_flat_state
+
+
+def _no_forward() -> None:
+    pass
+
+
+@contextlib.contextmanager
+def _controller_forward_skipped(sim):
+    """``sim.forward()`` a no-op inside: the only caller within ``_pre_action`` is the controller's
+    ``update``, and ``_step_raw`` has the state forwarded (``mj_forward`` or ``mj_step1``) before
+    each call. An instance attribute shadows ``MjSim.forward`` on this sim alone, and goes even
+    when the step raises."""
+    sim.forward = _no_forward
+    try:
+        yield
+    finally:
+        del sim.forward
 
 
 class RobosuiteSceneMixin:
@@ -27,32 +45,64 @@ class RobosuiteSceneMixin:
             for g in grippers:
                 g.current_action = np.zeros(g.dof)
 
-    def _step_raw(self, action: np.ndarray) -> None:
-        """One control step of the robosuite env: robosuite 1.4's ``MujocoEnv.step`` less two parts
+    def _step_raw(self, action: np.ndarray, two_phase: bool = True) -> None:
+        """One control step of the robosuite env: robosuite 1.4's ``MujocoEnv.step`` less the parts
         whose results nobody reads, bit-for-bit the same simulation (``tests/test_scene_env.py``).
 
-        - robosuite forwards the state before each substep's controller call, and the OSC
-          controller's ``update`` forwards the same, unchanged state again before it reads any of
-          it. ``mj_forward`` only derives quantities from the state (the solver's warm start is
-          written by ``mj_step`` alone), so the first of the two is redundant -- except on the
-          first substep, where the controller may skip its update (it has just been built by a
-          reset) and the state may have been written since (an init state): that one is kept.
+        Each physics substep, robosuite forwards the state, runs the controller (whose ``update``
+        forwards the same, unchanged state again before it reads any of it) and ``mj_step`` (a
+        third forward, with the new controls, then the integration). ``mj_forward`` only derives
+        quantities from the state (the solver's warm start is written by the integrator alone),
+        so only the last forward decides the next state. Left out here:
+
+        - Two of the three forwards. A policy step's first substep keeps robosuite's first, before
+          the controller: the state may have been written since the last forward (a reset, an
+          init state), the controller may skip its update after a reset, and the robot's buffers
+          take the eef force sensors (acceleration-stage) on that substep only. Every later
+          substep runs ``mj_step1`` (position and velocity stages), the controller, ``mj_step2``
+          (actuation, acceleration, constraint, integration): MuJoCo's documented split of
+          ``mj_step`` around setting controls, the same stage functions in the same order (no
+          control callback is installed). Nothing the controller reads there comes from a later
+          stage (site poses, Jacobians and the mass matrix are position-stage; velocities and
+          ``qfrc_bias`` velocity-stage) and neither stage reads ``ctrl``, so the controller's own
+          forward is skipped (``_controller_forward_skipped``). The split equals ``mj_step`` for
+          the Euler and implicit integrators only (``mj_step2`` integrates RK4 with Euler; our
+          LIBERO and MimicGen models are Euler): an RK4 model takes the previous loop, which
+          keeps the controller's forward and leaves out robosuite's before it after the first
+          substep, as ``two_phase=False`` does. One difference remains, in diverged runs only:
+          where MuJoCo's instability check resets the data, ``mj_step`` integrates the reset
+          state with zeroed controls, ``mj_step2`` with the controller's torques for it.
         - The observables (sampled every substep) and the observation dict: our envs run without
           camera observations and read the robot's state from ``sim`` (``robot_state``).
-        Together they were a fifth of a step's time (``benchmarks/rollout.py``, ``fast_step_speedup``).
+
+        ``benchmarks/rollout.py --only step`` times robosuite's step, the previous loop and this one.
         Callers still get the env's ``_post_action`` bookkeeping, the only place with side effects
         (LIBERO's object-state updates, robosuite's episode termination flag)."""
         env = self.raw
         if env.done:
             raise ValueError("executing action in terminated episode")
         env.timestep += 1
-        policy_step = True       # the controller takes a new goal on a policy step's first substep only
-        for _ in range(int(env.control_timestep / env.model_timestep)):
-            if policy_step:
-                env.sim.forward()
-            env._pre_action(action, policy_step)
-            env.sim.step()
-            policy_step = False
+        sim = env.sim
+        m, d = sim.model._model, sim.data._data
+        substeps = int(env.control_timestep / env.model_timestep)
+        if two_phase and m.opt.integrator != mujoco.mjtIntegrator.mjINT_RK4:
+            mujoco.mj_forward(m, d)
+            with _controller_forward_skipped(sim):
+                # the controller takes a new goal on a policy step's first substep only
+                env._pre_action(action, True)
+                mujoco.mj_step(m, d)
+                for _ in range(substeps - 1):
+                    mujoco.mj_step1(m, d)
+                    env._pre_action(action, False)
+                    mujoco.mj_step2(m, d)
+        else:
+            policy_step = True
+            for _ in range(substeps):
+                if policy_step:
+                    sim.forward()
+                env._pre_action(action, policy_step)
+                sim.step()
+                policy_step = False
         env.cur_time += env.control_timestep
         env._post_action(action)
 
