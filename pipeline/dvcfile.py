@@ -110,7 +110,9 @@ def _norm(p: str, wdir: str) -> str:
 
 
 def upstream(stages: Mapping[str, Stage], name: str) -> set[str]:
-    """Direct upstream stages of ``name``: those with an out equal to, or a folder containing, one of its deps."""
+    """Direct upstream stages of ``name``: those with an out equal to, inside, or a folder containing,
+    one of its deps (``label`` depends on the folder ``data/frames`` that holds each ``ingest``'s out),
+    as DVC's own graph has them."""
     st = stages[name]
     deps = [_norm(d, st.wdir) for d in st.deps]
     ups = set()
@@ -119,7 +121,7 @@ def upstream(stages: Mapping[str, Stage], name: str) -> set[str]:
             continue
         for o in s.outs:
             op = _norm(o.path, s.wdir)
-            if any(d == op or d.startswith(op + "/") for d in deps):
+            if any(d == op or d.startswith(op + "/") or op.startswith(d + "/") for d in deps):
                 ups.add(other)
                 break
     return ups

@@ -365,3 +365,19 @@ def test_stage_output_reaches_the_log_while_the_stage_runs(tmp_path):
                                dict(os.environ, PYTHONUNBUFFERED="1"), on_line)   # as _run_cmd sets it
     assert code == 4                                       # its own exit code: it did not time out
     assert seen == ["first", "second", "oops"] and out == "first\nsecond\noops\n"
+
+
+def test_upstream_is_dvcs_own_graph_for_every_stage_of_dvc_yaml():
+    """The scheduler starts a stage once its upstream stages are done, so upstream() must have every
+    edge of DVC's graph, including a dep on a folder that holds another stage's out (label on
+    data/frames, the ingests' outs inside it): that edge was missing once and label ran first."""
+    from dvc.repo import Repo
+    root = Path(__file__).resolve().parents[1]
+    stages = load_stages(root / "dvc.yaml")
+    with Repo(str(root)) as repo:
+        graph = repo.index.graph          # an edge runs from a stage to each stage it depends on
+        dvc_up = {st.name: {s.name for s in graph.successors(st) if getattr(s, "name", None) in stages}
+                  for st in graph.nodes if getattr(st, "name", None) in stages}
+    assert set(dvc_up) == set(stages)
+    assert {n: upstream(stages, n) for n in stages} == dvc_up
+    assert {f"ingest@{d}" for d in yaml.safe_load((root / "params.yaml").read_text())["datasets"]} <= dvc_up["label"]
