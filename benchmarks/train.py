@@ -4,6 +4,7 @@ setting of the training configs (``threads``: 0 = the process default, torch's o
 core, what training ran with before the knob; 1; 2 ...), in one run.
 
     .venv/bin/python benchmarks/train.py [--steps 8] [--threads 0,1,2] [--variants lada,no_scl,no_aw,clip_rt]
+    .venv/bin/python benchmarks/train.py --side-by-side [--steps 30] [--rounds 2]
 
 Prints the best and the median samples/s over the steps after the first (the best is the least
 disturbed by other processes on a shared machine, as timeit's minimum), the ratio of each setting's
@@ -11,12 +12,20 @@ median to the default's, and the largest difference of its per-step loss curve f
 (same seed, same batches: only the thread count differs). ``finetune/l1`` trains every parameter
 with augmentation; ``finetune/l1 default`` is the default profile's fine-tuning
 (``finetune.freeze: none``, ``finetune.augment.enabled: false``).
+
+``--side-by-side`` measures what ``lada repro`` does with the cores (pipeline/scheduler.py): the
+machine's training throughput with one process per core at one thread each, running at once, each
+pinned to its core, against one process with one thread per core (the old default), in alternating
+rounds of the same steps. The samples/s of each are the sums over processes of their median step
+rates; the last line is ``side by side: N x 1 thread X samples/s vs 1 x N threads Y samples/s (R.RRx)``.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -26,13 +35,61 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 
+def _one_finetune(threads: int, steps: int, batch: int) -> float:
+    """Median samples/s of the default profile's fine-tuning step (in-memory frames)."""
+    from train_fixtures import FinetuneItems
+    from lada.train import FinetuneConfig, finetune
+    speeds: list[float] = []
+    with tempfile.TemporaryDirectory() as d:
+        finetune(FinetuneConfig(model={"chunk": 8}, threads=threads, batch_size=batch, steps=steps, eval_every=10**6,
+                                eval_batches=1, checkpoint_every=10**6, augment={"enabled": False}), d,
+                 log_fn=lambda m, s: speeds.append(m["samples_per_s"]) if "samples_per_s" in m and s > 1 else None,
+                 train_data=FinetuneItems(4 * batch, size=128, chunk=8), heldout_data=FinetuneItems(batch, size=128, chunk=8))
+    return float(torch.tensor(speeds).median())
+
+
+def side_by_side(steps: int, batch: int, rounds: int) -> None:
+    cores = sorted(os.sched_getaffinity(0))
+    n = len(cores)
+
+    def launch(threads: int, core_set: list[int]) -> subprocess.Popen:
+        return subprocess.Popen([sys.executable, __file__, "--worker", str(threads), "--steps", str(steps),
+                                 "--batch", str(batch)], stdout=subprocess.PIPE, text=True,
+                                preexec_fn=lambda: os.sched_setaffinity(0, core_set))
+
+    def rate(procs: list[subprocess.Popen]) -> float:
+        outs = [p.communicate()[0] for p in procs]
+        if any(p.returncode for p in procs):
+            raise SystemExit(f"a worker failed: {outs}")
+        return sum(json.loads(o.strip().splitlines()[-1])["samples_per_s"] for o in outs)
+
+    one, many = [], []
+    for r in range(rounds):
+        one.append(rate([launch(n, cores)]))
+        many.append(rate([launch(1, [c]) for c in cores]))
+        print(f"round {r + 1}: {n} x 1 thread {many[-1]:.1f} samples/s, 1 x {n} threads {one[-1]:.1f} samples/s "
+              f"(load_avg_1min {os.getloadavg()[0]:.2f})", flush=True)
+    a, b = sum(many) / rounds, sum(one) / rounds
+    print(f"side by side: {n} x 1 thread {a:.1f} samples/s vs 1 x {n} threads {b:.1f} samples/s ({a / b:.2f}x)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=8)
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--threads", default="0,1,2", help="thread settings, in order (0 = process default; run it first)")
     ap.add_argument("--variants", default="lada,no_scl,no_aw,clip_rt")
+    ap.add_argument("--side-by-side", action="store_true", help="one 1-thread fine-tune per core at once vs one "
+                    "process with a thread per core (what lada repro does with the cores)")
+    ap.add_argument("--rounds", type=int, default=2, help="--side-by-side: alternating rounds")
+    ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)   # internal: one fine-tune, N threads
     a = ap.parse_args()
+    if a.worker is not None:
+        print(json.dumps({"samples_per_s": _one_finetune(a.worker, a.steps, a.batch)}))
+        return
+    if a.side_by_side:
+        side_by_side(a.steps, a.batch, a.rounds)
+        return
     from train_fixtures import FinetuneItems, PretrainItems
     from lada.train import FinetuneConfig, PretrainConfig, finetune, pretrain
     settings = [int(t) for t in a.threads.split(",")]

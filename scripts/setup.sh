@@ -11,7 +11,9 @@ if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && "$VENV/bin/python" -c "
   echo "setup: $VENV is up to date"; exit 0
 fi
 # MuJoCo renders headless through EGL (Mesa llvmpipe on a CPU machine).
-if ! ldconfig -p | grep -q libEGL.so.1 && command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
+# ldconfig lives in /sbin, which a minimal PATH (env -i, cron) may leave out
+ldconfig=$(command -v ldconfig || echo /sbin/ldconfig)
+if ! "$ldconfig" -p 2>/dev/null | grep -q libEGL.so.1 && command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
   apt-get update -qq && apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null
 fi
 [ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
