@@ -156,6 +156,17 @@ def downstream_closure(stages: dict[str, Stage], names: list[str], roots: set[st
 
 # ---------------------------------------------------------------- running dvc
 
+def remove_outs(base: Path, paths: list[str]) -> None:
+    """Remove a stage's non-persistent outs (``paths``, relative to its wdir ``base``) before it
+    runs, as ``dvc repro`` does."""
+    for out in paths:
+        p = Path(base, out)
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        elif p.exists() or p.is_symlink():
+            p.unlink()
+
+
 def tail(text: str, n: int = 3000) -> str:
     return text[-n:] if len(text) > n else text
 

@@ -35,7 +35,7 @@ from prefect.futures import wait
 from prefect.task_runners import ProcessPoolTaskRunner
 
 from lada.variants import VARIANT_NAMES
-from pipeline.dvcfile import (Stage, downstream_closure, load_stages, repro_under_parent, run_dvc, stale_stages, tail,
+from pipeline.dvcfile import (Stage, downstream_closure, load_stages, remove_outs, repro_under_parent, run_dvc, stale_stages, tail,
                               tool_env, topological, upstream)
 from pipeline.params import load_params
 
@@ -78,12 +78,7 @@ def _run_cmd(name: str, cmds: list[str], cwd: str, env: dict[str, str], clear: l
     an argument list and run without a shell (see the module docstring)."""
     from prefect.runtime import task_run
     if task_run.run_count <= 1:
-        for out in clear:
-            p = Path(cwd, out)
-            if p.is_dir() and not p.is_symlink():
-                shutil.rmtree(p)
-            elif p.exists() or p.is_symlink():
-                p.unlink()
+        remove_outs(Path(cwd), clear)
     try:
         logger = get_run_logger()
     except MissingContextError:                # called outside a flow run (tests, scripts)

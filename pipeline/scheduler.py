@@ -25,7 +25,6 @@ whose exact inputs ran before is run again), and frozen stages (``dvc.yaml`` has
 from __future__ import annotations
 
 import os
-import shutil
 import subprocess
 import threading
 import time
@@ -34,7 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Mapping
 
-from pipeline.dvcfile import (Stage, downstream_closure, load_stages, prune_lock, run_dvc, stale_stages, tool_env,
+from pipeline.dvcfile import (Stage, downstream_closure, load_stages, prune_lock, remove_outs, run_dvc, stale_stages, tool_env,
                               topological, upstream)
 
 
@@ -88,18 +87,6 @@ def _descendants(stages: Mapping[str, Stage], names: list[str]) -> dict[str, int
     return {n: len(below[n]) for n in names}
 
 
-def _clear_outs(root: Path, st: Stage) -> None:
-    """Remove a stage's non-persistent outs before it runs, as ``dvc repro`` does."""
-    for out in st.outs:
-        if out.persist:
-            continue
-        p = root / st.wdir / out.path
-        if p.is_dir() and not p.is_symlink():
-            shutil.rmtree(p)
-        elif p.exists() or p.is_symlink():
-            p.unlink()
-
-
 def slots(jobs: int, cores: list[int] | None = None) -> list[set[int] | None]:
     """The CPU cores of each of ``jobs`` slots: the available cores split evenly, so two stages never
     share a core (an evaluation's renderer and torch size their thread pools to the cores they
@@ -124,7 +111,7 @@ def run_stage(root: Path, st: Stage, env: Mapping[str, str], echo: Callable[[str
     ``echo`` as ``[stage] line``. ``cores``: the CPU cores its processes may use (Linux affinity is
     per thread and inherited at fork, so it is set on the calling thread just before the command
     starts). RuntimeError names the stage, the command and its exit code."""
-    _clear_outs(root, st)
+    remove_outs(root / st.wdir, [o.path for o in st.outs if not o.persist])
     if cores is not None:
         os.sched_setaffinity(0, cores)
     for cmd in st.cmds:

@@ -36,8 +36,8 @@ def _toy(root: Path) -> None:
     (root / "params.yaml").write_text(yaml.safe_dump({"n": 1}))
     stages = {
         "prepare": _stage("data/p.txt", "prepare", 0, []),
-        "left": _stage("data/l.txt", "left", 1.5, ["data/p.txt"]),
-        "right": _stage("data/r.txt", "right", 1.5, ["data/p.txt"]),
+        "left": _stage("data/l.txt", "left", 4, ["data/p.txt"]),
+        "right": _stage("data/r.txt", "right", 4, ["data/p.txt"]),
         "join": _stage("data/j.txt", "join", 0, ["data/l.txt", "data/r.txt"]),
         "side": _stage("data/s.txt", "side", 0, []),
     }
