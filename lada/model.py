@@ -180,22 +180,50 @@ class LadaModel(nn.Module):
     def encode_image(self, pixels: torch.Tensor) -> torch.Tensor:          # (B, 3, S, S) -> (B, E)
         return self.clip.encode_image(pixels)
 
-    def encode_text(self, tokens: torch.Tensor) -> torch.Tensor:           # (B, L) -> (B, E)
+    def encode_text(self, tokens: torch.Tensor, trim: bool = False) -> torch.Tensor:   # (B, L) -> (B, E)
         """A batch repeats a few instructions (a default LIBERO batch of 32 holds ~8), and each
         token row's feature depends on that row alone, so every distinct row is encoded once and
         gathered back (the gradient of a repeated row sums over its copies, as before): the text
-        tower's share of a fine-tuning step falls from ~9 ms to ~3 ms of ~76 ms on 2 cores."""
+        tower's share of a fine-tuning step falls from ~9 ms to ~3 ms of ~76 ms on 2 cores.
+
+        ``trim``: run the tower on the first ``T`` positions only, ``T`` = the batch's last
+        end-of-text position + 1 (see :meth:`_encode_trimmed`); the same function, computed on
+        less padding. CLIP-RT*'s 50 motion phrases end by position 12 of 32, so its text tower
+        forward and backward fall from ~270 to ~120 ms a step at one thread. LaDA's paths keep
+        the full context: trimming changes float rounding in the last bits (max |diff| ~2e-6 on
+        the phrases), which a 3000-step training amplifies, and the committed LaDA rows are
+        reproduced bit for bit only by the same arithmetic."""
+        enc = self._encode_trimmed if trim and self._can_trim() else self.clip.encode_text
         uniq, inverse = torch.unique(tokens, dim=0, return_inverse=True)
         if uniq.shape[0] == tokens.shape[0]:
-            return self.clip.encode_text(tokens)
-        return self.clip.encode_text(uniq)[inverse]
+            return enc(tokens)
+        return enc(uniq)[inverse]
 
-    def encode_descriptions(self, descriptions: list[str]) -> torch.Tensor:
+    def _can_trim(self) -> bool:
+        c = self.clip
+        return (getattr(c, "text_pool_type", None) == "argmax" and getattr(c, "attn_mask", None) is not None
+                and hasattr(c, "positional_embedding") and hasattr(c, "transformer"))
+
+    def _encode_trimmed(self, tokens: torch.Tensor) -> torch.Tensor:       # (B, L) -> (B, E)
+        """OpenCLIP's ``CLIP.encode_text`` on ``tokens[:, :T]``. Exact in real arithmetic: the
+        tower is causal (``attn_mask``) and pools the end-of-text token (the largest id in a row,
+        ``text_pool_type == "argmax"``), so the padding after it never reaches the pooled feature
+        and receives zero gradient; LayerNorm and the MLP act per position."""
+        c = self.clip
+        eot = tokens.argmax(dim=-1)
+        t = int(eot.max()) + 1
+        cast = c.transformer.get_cast_dtype()
+        x = c.token_embedding(tokens[:, :t]).to(cast) + c.positional_embedding[:t].to(cast)
+        x = c.ln_final(c.transformer(x, attn_mask=c.attn_mask[:t, :t]))
+        x = x[torch.arange(x.shape[0], device=x.device), eot]
+        return c.text_projection(x) if isinstance(c.text_projection, nn.Linear) else x @ c.text_projection
+
+    def encode_descriptions(self, descriptions: list[str], trim: bool = False) -> torch.Tensor:
         """(B,) strings -> (B, E). Many samples share one description, so each distinct string is
-        encoded once per call and the rows are gathered back."""
+        encoded once per call and the rows are gathered back. ``trim``: see :meth:`encode_text`."""
         uniq: dict[str, int] = {}
         index = torch.tensor([uniq.setdefault(d, len(uniq)) for d in descriptions], device=self._mean.device)
-        return self.encode_text(self.tokenize(list(uniq)))[index]
+        return self.encode_text(self.tokenize(list(uniq)), trim=trim)[index]
 
     def fuse(self, v: torch.Tensor, l: torch.Tensor) -> torch.Tensor:
         """FiLM of the standardised image feature by the instruction feature -> (B, E).

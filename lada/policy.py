@@ -115,7 +115,15 @@ class LadaPolicy:
 
 
 class ClipRtPolicy:
-    """The CLIP-RT* baseline: one decoded motion per query, returned as ``(repeat, 7)``."""
+    """The CLIP-RT* baseline: one decoded motion per query, returned as ``(repeat, 7)``.
+
+    Stateful: it remembers its last gripper command (arm motions keep the gripper), so one
+    instance serves one episode at a time. For E envs in lockstep, :meth:`fork` gives siblings
+    that share the model, the class-text matrix and the instruction cache but keep their own
+    gripper, and :meth:`predict_siblings` answers several siblings' queries with one image-tower
+    forward (the evaluator's ``lada.sim.pool.Runner`` does both)."""
+
+    TEXT_CACHE_SIZE = 4096                          # distinct instruction strings kept, then cleared
 
     def __init__(self, model: Any, crop_scale: float, action_space: str = "osc_pose", repeat: int = 1,
                  device: str = "cpu") -> None:
@@ -124,7 +132,10 @@ class ClipRtPolicy:
         from lada.baselines.clip_rt import PHRASES
         self.model, self.crop_scale, self.action_space, self.repeat, self.device = model, crop_scale, action_space, repeat, device
         with torch.no_grad():
-            self.class_text = torch.nn.functional.normalize(model.encode_descriptions(list(PHRASES)).float(), dim=-1)
+            self.class_text = torch.nn.functional.normalize(model.encode_descriptions(list(PHRASES), trim=True).float(), dim=-1)
+        # instruction -> (1, E) feature of its prompted text, shared with every fork (see _text)
+        self.text_cache: dict[str, torch.Tensor] = {}
+        self.family = object()      # shared with every fork: predict_siblings' check, the evaluator's group key
         self.reset()
 
     @classmethod
@@ -139,18 +150,76 @@ class ClipRtPolicy:
     def reset(self) -> None:
         self.gripper = 0.0                          # canonical: episodes start open
 
+    def fork(self) -> "ClipRtPolicy":
+        """A sibling for another env slot: the same model, class texts and instruction cache (no
+        copy, no second model in memory), its own gripper, reset. Its queries may be answered
+        together with this one's by :meth:`predict_siblings`."""
+        import copy
+        twin = copy.copy(self)                      # shallow: the shared objects stay shared
+        twin.reset()
+        return twin
+
+    @torch.no_grad()
+    def _text(self, instruction: str) -> torch.Tensor:
+        """(1, E) text feature of ``prompted([instruction])``, computed once per instruction.
+
+        An episode asks with one instruction at every step, and its text feature cost ~7 ms of a
+        ~25 ms query at one thread. The feature is computed exactly as a query would (a batch of
+        one, trimmed), so a cached query is bit-identical to an uncached one; the cache is valid
+        while the weights do not change (an evaluation policy is built from a checkpoint, in eval
+        mode, and never trained). Cleared in place past ``TEXT_CACHE_SIZE`` strings, so the forks
+        sharing it keep sharing it."""
+        feat = self.text_cache.get(instruction)
+        if feat is None:
+            from lada.baselines.clip_rt import prompted
+            if len(self.text_cache) >= self.TEXT_CACHE_SIZE:
+                self.text_cache.clear()
+            m = self.model
+            feat = self.text_cache[instruction] = m.encode_text(m.tokenize(prompted([instruction])), trim=True)
+        return feat
+
+    def _classes(self, pixels: torch.Tensor, instructions: list[str]) -> np.ndarray:
+        """(B, H, W, 3) uint8 tensor, B instructions -> (B,) motion class ids: one image-tower
+        forward, each row's text feature from the cache."""
+        from lada.baselines.clip_rt import context
+        from lada.train.augment import center_crop
+        m = self.model
+        v = m.encode_image(m.preprocess(center_crop(pixels, self.crop_scale)))
+        ctx = context(v, torch.cat([self._text(s) for s in instructions])).float()
+        return (torch.nn.functional.normalize(ctx, dim=-1) @ self.class_text.T).argmax(1).cpu().numpy()
+
     @torch.no_grad()
     def predict(self, image: np.ndarray, instruction: str) -> np.ndarray:
         """(H, W, 3) uint8, str -> (repeat, 7) float32 actions in ``action_space`` units."""
-        from lada.baselines.clip_rt import context, decode, prompted
-        from lada.train.augment import center_crop
-        m = self.model
-        x = center_crop(_image_batch(image, self.device), self.crop_scale)
-        ctx = context(m.encode_image(m.preprocess(x)), m.encode_text(m.tokenize(prompted([instruction])))).float()
-        cls = (torch.nn.functional.normalize(ctx, dim=-1) @ self.class_text.T).argmax(1).cpu().numpy()
+        from lada.baselines.clip_rt import decode
+        cls = self._classes(_image_batch(image, self.device), [instruction])
         a = decode(cls, np.array([self.gripper]))                           # (1, 7) canonical
         self.gripper = float(a[0, 6])
         return _to_space(np.repeat(a, self.repeat, axis=0), self.action_space)
+
+    @torch.no_grad()
+    def predict_siblings(self, siblings: list["ClipRtPolicy"], images: np.ndarray,
+                         instructions: list[str]) -> np.ndarray:
+        """B siblings (this policy's forks, this one included or not, each at most once), (B, H, W, 3)
+        uint8, B instructions -> (B, repeat, 7) float32: row i is ``siblings[i].predict(images[i],
+        instructions[i])`` (up to the image tower's float rounding at batch B), in one image-tower
+        forward (batch 4 costs ~2x batch 1, not 4x). Each row decodes with its own sibling's
+        gripper and updates it; nothing is updated when the call raises, so the caller may then ask
+        each row on its own."""
+        from lada.baselines.clip_rt import decode
+        siblings, instructions = list(siblings), list(instructions)
+        if len(siblings) != len(instructions):
+            raise ValueError(f"{len(siblings)} siblings for {len(instructions)} instructions")
+        if len({id(p) for p in siblings}) != len(siblings):
+            raise ValueError("a sibling appears twice: its second query depends on its first's gripper")
+        if any(getattr(p, "family", None) is not self.family for p in siblings):
+            raise ValueError("predict_siblings needs forks of this policy (or the policy it was forked from)")
+        cls = self._classes(_image_stack(images, len(instructions), self.device), instructions)
+        a = decode(cls, np.array([p.gripper for p in siblings]))            # (B, 7) canonical
+        out = _to_space(np.repeat(a[:, None, :], self.repeat, axis=1), self.action_space)
+        for p, g in zip(siblings, a[:, 6]):
+            p.gripper = float(g)
+        return out
 
 
 def load_policy(path: str | Path, action_space: str = "osc_pose", device: str = "cpu") -> LadaPolicy | ClipRtPolicy:

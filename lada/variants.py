@@ -44,7 +44,7 @@ def _action_embedding(model: Any, images: Any, texts: list[str]) -> Any:
 def _clip_rt_context(model: Any, images: Any, texts: list[str]) -> Any:
     """CLIP-RT*'s context ``normalize(v) + normalize(l)``: no FiLM, adapter or heads."""
     from lada.baselines.clip_rt import context
-    return context(model.encode_image(model.preprocess(images)), model.encode_text(model.tokenize(texts)))
+    return context(model.encode_image(model.preprocess(images)), model.encode_text(model.tokenize(texts), trim=True))
 
 
 def _import(path: str) -> Any:

@@ -12,11 +12,17 @@ per episode.
 
 Each stage is run as DVC runs it (``dvc/stage/run.py``): its non-persistent outs removed, then each
 ``cmd`` in turn through the shell, in the stage's ``wdir``. A stage starts once every stage it
-depends on has been committed; stages with the most stages downstream of them start first, so the
-long chains (the LIBERO corpora) begin while short side branches fill the other slot. ``dvc commit
--f <stage>`` then hashes its deps and outs into ``dvc.lock`` and the cache, one DVC process at a
-time, so an interrupted run resumes where ``dvc status`` says it stopped. After a failure no new
-stage starts; the running ones finish and are committed.
+depends on has been committed. Among the ready stages the one heading the longest chain of
+expected work starts first (critical-path list scheduling): each stage's expected seconds are its
+duration in the last run that ran it, kept in ``reports/stage_times.json`` (:data:`TIMES_FILE`,
+committed with the reports, so a clean clone schedules by the committed run's times); a stage
+with no record counts as the median of its group (``finetune@*``), else of all. Counting stages
+instead of seconds had started the 25-minute LIBERO fine-tunes after every short fine-tune, and
+CLIP-RT*'s 20-minute generalization evaluation, which only ``tables`` follows, last: the run's
+final 20 minutes were that one stage. ``dvc commit -f <stage>`` then hashes its deps and outs
+into ``dvc.lock`` and the cache, one DVC process at a time, while the next stage already runs on
+the freed cores; an interrupted run resumes where ``dvc status`` says it stopped. After a failure
+no new stage starts; the running ones finish and are committed.
 
 What this engine does not do that ``dvc repro`` does: restore outputs from DVC's run-cache (a stage
 whose exact inputs ran before is run again), and frozen stages (``dvc.yaml`` has none).
@@ -24,17 +30,23 @@ whose exact inputs ran before is run again), and frozen stages (``dvc.yaml`` has
 
 from __future__ import annotations
 
+import json
 import os
+import queue
+import statistics
 import subprocess
 import threading
 import time
-from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Mapping
 
 from pipeline.dvcfile import (Stage, downstream_closure, load_stages, prune_lock, remove_outs, run_dvc, stale_stages, tool_env,
                               topological, upstream)
+
+
+TIMES_FILE = "reports/stage_times.json"     # {"seconds": {stage: s}}: the last run of each stage
 
 
 @dataclass
@@ -77,14 +89,53 @@ def plan(root: Path, targets: list[str] | None = None, force: bool = False
     return stages, [n for n in names if n in todo]
 
 
-def _descendants(stages: Mapping[str, Stage], names: list[str]) -> dict[str, int]:
-    """How many of ``names`` lie downstream of each of them (the scheduling priority)."""
+def load_times(path: Path) -> dict[str, float]:
+    """Stage -> seconds of its last run, from :data:`TIMES_FILE`; {} when there is none. A file
+    that cannot be read is an error naming it (a hand-edited file should not silently reorder)."""
+    path = Path(path)
+    if not path.exists():
+        return {}
+    try:
+        data = json.loads(path.read_text())
+        return {str(k): float(v) for k, v in data["seconds"].items()}
+    except (ValueError, KeyError, TypeError, AttributeError) as e:
+        raise ValueError(f"{path}: not a stage-times file ({{\"seconds\": {{stage: seconds}}}}): {e}") from None
+
+
+def save_times(path: Path, seconds: Mapping[str, float]) -> None:
+    """Merge ``seconds`` into :data:`TIMES_FILE` (the stages that ran replace their old records)."""
+    path = Path(path)
+    merged = {**load_times(path), **{k: round(float(v), 1) for k, v in seconds.items()}}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"about": "seconds of each stage's commands in the last `lada repro` that ran it; "
+                               "the scheduler's priorities (pipeline/scheduler.py)",
+                               "seconds": dict(sorted(merged.items()))}, indent=1) + "\n")
+    tmp.replace(path)
+
+
+def expected_seconds(names: list[str], known: Mapping[str, float]) -> dict[str, float]:
+    """Each stage's recorded seconds; else the median of its group's (the part before '@'); else
+    of all records; else 1 (no records at all: the critical path then counts stages)."""
+    groups: dict[str, list[float]] = {}
+    for k, v in known.items():
+        groups.setdefault(k.split("@")[0], []).append(v)
+    fallback = statistics.median(known.values()) if known else 1.0
+    return {n: known[n] if n in known else statistics.median(groups[n.split("@")[0]])
+            if n.split("@")[0] in groups else fallback for n in names}
+
+
+def critical_path(stages: Mapping[str, Stage], names: list[str], cost: Mapping[str, float]) -> dict[str, float]:
+    """For each of ``names``: its own cost plus the costliest chain of ``names`` downstream of it
+    (the scheduling priority: the longest remaining path to the end of the run)."""
     ups = {n: upstream(stages, n) & set(names) for n in names}
-    below: dict[str, set[str]] = {n: set() for n in names}
+    below: dict[str, float] = {n: 0.0 for n in names}
+    crit: dict[str, float] = {}
     for n in reversed(topological(dict(stages), names)):     # a stage's children come before it
+        crit[n] = cost[n] + below[n]
         for u in ups[n]:
-            below[u] |= below[n] | {n}
-    return {n: len(below[n]) for n in names}
+            below[u] = max(below[u], crit[n])
+    return crit
 
 
 def slots(jobs: int, cores: list[int] | None = None) -> list[set[int] | None]:
@@ -126,22 +177,26 @@ def run_stage(root: Path, st: Stage, env: Mapping[str, str], echo: Callable[[str
 
 
 def run(root: Path, stages: Mapping[str, Stage], todo: list[str], jobs: int,
-        env: Mapping[str, str] | None = None, echo: Callable[[str], None] = print) -> Outcome:
+        env: Mapping[str, str] | None = None, echo: Callable[[str], None] = print,
+        times: Path | None = None) -> Outcome:
     """Run the stages ``todo`` (each of whose upstream stages is either in ``todo`` or up to date),
-    at most ``jobs`` at once, each committed to DVC when it ends; returns what happened."""
+    at most ``jobs`` at once, each committed to DVC when it ends; returns what happened.
+    ``times``: the stage-times file that orders them (:data:`TIMES_FILE`); each stage that runs
+    records its seconds there as it ends."""
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
     root = Path(root)
     full_env = {**tool_env(), "PYTHONUNBUFFERED": "1", **(env or {})}
     planned = set(todo)
     needs = {n: upstream(stages, n) & planned for n in todo}
-    rank = _descendants(stages, todo)
+    rank = critical_path(stages, todo, expected_seconds(todo, load_times(times) if times else {}))
     order = {n: i for i, n in enumerate(todo)}
     pending = sorted(todo, key=lambda n: (-rank[n], order[n]))
     out = Outcome()
     done: set[str] = set()
     dvc_lock = threading.Lock()                    # one DVC process at a time (its repo lock)
     print_lock = threading.Lock()
+    events: queue.Queue[tuple[str, str, object]] = queue.Queue()   # (freed | done | failed, stage, detail)
 
     def say(line: str) -> None:
         with print_lock:
@@ -149,47 +204,53 @@ def run(root: Path, stages: Mapping[str, Stage], todo: list[str], jobs: int,
 
     free = list(slots(jobs))
     everything = set(_available_cores()) or None
-    slot_lock = threading.Lock()
 
-    def one(name: str) -> float:
+    def one(name: str, cores: set[int] | None) -> None:
         t0 = time.monotonic()
-        with slot_lock:
-            cores = free.pop()
         say(f"Running stage '{name}'" + (f" on core(s) {sorted(cores)}:" if cores else ":"))
         try:
-            run_stage(root, stages[name], full_env, say, cores)
-        finally:
-            if cores is not None and everything is not None:
-                os.sched_setaffinity(0, everything)   # this thread's DVC commit may use any core
-            with slot_lock:
-                free.append(cores)
-        with dvc_lock:
-            run_dvc(root, "commit", "-f", name)
-        seconds = time.monotonic() - t0
-        say(f"stage '{name}' done and committed in {seconds:.0f} s")
-        return seconds
+            try:
+                run_stage(root, stages[name], full_env, say, cores)
+            finally:
+                if cores is not None and everything is not None:
+                    os.sched_setaffinity(0, everything)   # this thread's DVC commit may use any core
+                events.put(("freed", name, cores))     # the next stage may start on these cores now
+            ran_s = time.monotonic() - t0
+            with dvc_lock:
+                run_dvc(root, "commit", "-f", name)
+                if times is not None:
+                    save_times(times, {name: ran_s})
+            seconds = time.monotonic() - t0
+            say(f"stage '{name}' done and committed in {seconds:.0f} s")
+            events.put(("done", name, seconds))
+        except Exception as e:                      # noqa: BLE001 -- reported, the others finish
+            events.put(("failed", name, str(e)))
 
-    running: dict[Future[float], str] = {}
-    with ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="stage") as pool:
+    running: set[str] = set()                      # started and not yet committed (or failed)
+    # up to ``jobs`` stages run commands; as many more threads may be committing the ones before
+    with ThreadPoolExecutor(max_workers=2 * jobs, thread_name_prefix="stage") as pool:
         while pending or running:
             if not out.failed:
                 for name in [n for n in pending if needs[n] <= done]:
-                    if len(running) >= jobs:
+                    if not free:
                         break
                     pending.remove(name)
-                    running[pool.submit(one, name)] = name
+                    running.add(name)
+                    pool.submit(one, name, free.pop())
             if not running:
                 break
-            finished, _ = wait(running, return_when=FIRST_COMPLETED)
-            for f in finished:
-                name = running.pop(f)
-                try:
-                    out.seconds[name] = f.result()
-                    out.ran.append(name)
-                    done.add(name)
-                except Exception as e:                  # noqa: BLE001 -- reported, the others finish
-                    out.failed[name] = str(e)
-                    say(f"stage '{name}' failed: {e}")
+            kind, name, detail = events.get()
+            if kind == "freed":
+                free.append(detail)                    # type: ignore[arg-type]
+            elif kind == "done":
+                running.discard(name)
+                out.seconds[name] = float(detail)      # type: ignore[arg-type]
+                out.ran.append(name)
+                done.add(name)
+            else:
+                running.discard(name)
+                out.failed[name] = str(detail)
+                say(f"stage '{name}' failed: {detail}")
     out.not_started = [n for n in todo if n in pending]
     return out
 
@@ -206,7 +267,7 @@ def repro(root: Path, targets: list[str] | None = None, force: bool = False, job
     echo(f"{len(todo)} stage(s) to run, {jobs} at a time" if todo else "Data and pipelines are up to date.")
     tags = {"flow": "repro", "targets": ",".join(targets or []), "jobs": str(jobs)}
     with tracking.parent_run("repro", tags, root=root):
-        out = run(root, stages, todo, jobs, echo=echo)
+        out = run(root, stages, todo, jobs, echo=echo, times=root / TIMES_FILE)
         if out.failed:
             raise RuntimeError(f"stages failed: {sorted(out.failed)}; not started: {out.not_started}; "
                                f"committed: {out.ran}\n" + "\n".join(f"{k}: {v}" for k, v in out.failed.items()))

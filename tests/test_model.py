@@ -114,3 +114,29 @@ def test_heads_see_standardised_embeddings(tiny_model):
     assert torch.allclose(a, b, atol=1e-2)          # un-normalised, the offset moves them by O(10)
     for n in la:
         assert torch.allclose(la[n], lb[n], atol=1e-2)
+
+
+def test_trimmed_text_encoding_is_the_full_context_function_with_its_gradients(tiny_model):
+    """``encode_text(trim=True)`` runs the tower on the positions up to the batch's last
+    end-of-text token only: features and every parameter gradient match the full context."""
+    from lada.baselines.clip_rt import PHRASES, prompted
+    m = copy.deepcopy(tiny_model).train()
+    texts = list(PHRASES[:20]) + prompted(["pick up the black bowl and place it on the plate"])
+    tokens = m.tokenize(texts)
+    eot = int(tokens.argmax(-1).max())
+    assert eot + 1 < tokens.shape[1]                          # there is padding to drop
+    grads = []
+    for trim in (False, True):
+        m.zero_grad(set_to_none=True)
+        out = m.encode_text(tokens, trim=trim)
+        (out * torch.linspace(-1, 1, out.shape[1])).sum().backward()
+        grads.append((out.detach(), {n: p.grad.clone() for n, p in m.clip.named_parameters() if p.grad is not None}))
+    (full, g_full), (trimmed, g_trim) = grads
+    torch.testing.assert_close(trimmed, full, atol=1e-5, rtol=1e-4)
+    assert set(g_trim) == set(g_full) and "positional_embedding" in g_full
+    for name, g in g_full.items():
+        torch.testing.assert_close(g_trim[name], g, atol=1e-5, rtol=1e-4, msg=name)
+    # positions past every row's end of text get no gradient in either: trimming drops only them
+    assert float(g_full["positional_embedding"][eot + 1:].abs().max()) == 0.0
+    # descriptions take the same switch
+    torch.testing.assert_close(m.encode_descriptions(texts, trim=True), m.encode_descriptions(texts), atol=1e-5, rtol=1e-4)

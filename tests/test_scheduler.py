@@ -141,10 +141,55 @@ def test_slots_split_the_cores_and_a_stage_runs_on_its_own(toy, tmp_path):
     assert int((tmp_path / "log" / "runs.txt").read_text().splitlines()[-1].split()[3]) == len(cores)
 
 
-def test_priority_puts_long_chains_first(toy):
+def test_priority_is_the_longest_chain_of_expected_seconds(toy):
     stages = load_stages(toy / "dvc.yaml")
-    rank = scheduler._descendants(stages, list(stages))
-    assert rank == {"prepare": 3, "left": 1, "right": 1, "join": 0, "side": 0}
+    names = list(stages)
+    cost = scheduler.expected_seconds(names, {"prepare": 1, "left": 10, "right": 2, "join": 1, "side": 5})
+    assert scheduler.critical_path(stages, names, cost) == {"prepare": 12, "left": 11, "right": 3, "join": 1, "side": 5}
+    # no record of a stage: its group's median, else every record's, else 1 (then it counts stages)
+    assert scheduler.expected_seconds(["finetune@c", "eval@x"], {"finetune@a": 10, "finetune@b": 30, "demos@a": 1}) \
+        == {"finetune@c": 20, "eval@x": 10}
+    assert scheduler.critical_path(stages, names, scheduler.expected_seconds(names, {})) == \
+        {"prepare": 3, "left": 2, "right": 2, "join": 1, "side": 1}
+
+
+def test_a_run_records_its_stage_times_and_the_next_follows_them(toy, tmp_path):
+    times = toy / scheduler.TIMES_FILE
+    # side heads the longest expected chain (100 s against prepare -> left -> join, 3 s)
+    scheduler.save_times(times, {"side": 100.0, "prepare": 1, "left": 1, "right": 1, "join": 1, "gone": 3.0})
+    stages, todo = scheduler.plan(toy)
+    out = scheduler.run(toy, stages, todo, jobs=1, echo=lambda line: None, times=times)
+    assert sorted(out.ran) == sorted(stages)
+    runs = _log(tmp_path / "log" / "runs.txt")
+    assert min(runs, key=lambda tag: runs[tag][0][0]) == "side"
+    recorded = scheduler.load_times(times)
+    assert set(recorded) == set(stages) | {"gone"}               # merged: old records are kept
+    assert recorded["left"] >= 4 and recorded["side"] < 100
+    times.write_text("[1, 2]")
+    with pytest.raises(ValueError, match="stage_times.json"):
+        scheduler.load_times(times)
+
+
+def test_the_next_stage_starts_while_the_last_one_commits(toy, tmp_path, monkeypatch):
+    """A stage's cores are free once its commands end: its ``dvc commit`` runs beside the next stage."""
+    import time as _time
+    real = scheduler.run_dvc
+    commits: list[tuple[str, float, float]] = []
+
+    def slow_commit(root, *args):
+        t0 = _time.time()
+        if args[-1] == "prepare":
+            _time.sleep(3)
+        real(root, *args)
+        commits.append((args[-1], t0, _time.time()))
+
+    monkeypatch.setattr(scheduler, "run_dvc", slow_commit)
+    stages, todo = scheduler.plan(toy)
+    scheduler.run(toy, stages, todo, jobs=1, echo=lambda line: None)
+    runs = _log(tmp_path / "log" / "runs.txt")
+    (_, c0, c1), = [c for c in commits if c[0] == "prepare"]
+    assert c0 < runs["side"][0][0] < c1, (commits, runs)         # side ran during prepare's commit
+    assert runs["left"][0][0] > c1 and runs["right"][0][0] > c1  # prepare's children waited for it
 
 
 def test_lada_repro_runs_the_scheduler_under_one_parent_run(toy, tmp_path, monkeypatch):

@@ -77,7 +77,7 @@ class ServedPolicy:
         from lada.policy import _to_space
         p = self.policy
         m = p.model
-        ctx = context(m.encode_image(self._pixels(batch)), m.encode_text(m.tokenize(prompted(texts)))).float()
+        ctx = context(m.encode_image(self._pixels(batch)), m.encode_text(m.tokenize(prompted(texts)), trim=True)).float()
         cls = (torch.nn.functional.normalize(ctx, dim=-1) @ p.class_text.T).argmax(1).cpu().numpy()
         a = decode(cls, np.array([s.gripper for s in sessions]))           # (B, 7) canonical
         for s, g in zip(sessions, a[:, 6]):

@@ -72,8 +72,10 @@ def local_caches(n: int) -> list[_EnvCache]:
 class _Policies:
     """The policies of one process, each built on first use from its request's factory (a worker
     of a batched evaluation may serve several checkpoints). Env slot 0, and every slot of a policy
-    with ``predict_batch`` (whose rows are independent episodes), share one instance; a policy
-    without it gets one instance per slot, so per-episode state never crosses episodes."""
+    with ``predict_batch`` (whose rows are independent episodes), share one instance; every other
+    slot gets an instance of its own, so per-episode state never crosses episodes: a ``fork()`` of
+    slot 0's instance where the policy has one (ClipRtPolicy: a sibling sharing the model, whose
+    queries ``Runner`` batches through ``predict_siblings``), else one built by the factory."""
 
     def __init__(self, factories: dict[str, Callable[[], Policy]]) -> None:
         self.factories = factories
@@ -86,7 +88,8 @@ class _Policies:
         if slot == 0 or shared[0] is None or hasattr(shared[0], "predict_batch"):
             return shared
         if (name, slot) not in self.built:
-            self.built[(name, slot)] = _build_policy(self.factories[name])
+            fork = getattr(shared[0], "fork", None)
+            self.built[(name, slot)] = _build_policy(fork if callable(fork) else self.factories[name])
         return self.built[(name, slot)]
 
 
@@ -113,9 +116,10 @@ _NO_JOB_NOW = object()
 
 class Runner:
     """Runs jobs on E env slots in lockstep: every round each live slot renders its query frame,
-    the round's queries go to the policies (one ``predict_batch`` per policy where it has one and
-    more than one slot asks, else one ``predict`` each), then each slot executes its chunk. A slot
-    whose episode ends takes the next job. E = 1: one ``predict`` per query, as one env a worker."""
+    the round's queries go to the policies (where more than one slot asks: one ``predict_batch``
+    per policy that has one, one ``predict_siblings`` per family of forks that has it, else one
+    ``predict`` each), then each slot executes its chunk. A slot whose episode ends takes the next
+    job. E = 1: one ``predict`` per query, as one env a worker."""
 
     def __init__(self, factories: dict[str, Callable[[], Policy]], caches: list[_EnvCache],
                  parts: dict[str, str], video_dirs: dict[str, str | None],
@@ -186,23 +190,39 @@ class Runner:
                     return True
 
     def _answer(self, live: list[_Slot]) -> list[Any]:
+        """The round's answers, one per live slot: a (K, 7) chunk, or the exception its query raised.
+
+        Rows are grouped by policy and image shape: a shared instance's rows by its id, the rows of
+        a forked policy's siblings (one instance per slot, ``predict_siblings``) by the ``family``
+        object they share. A group of more than one row is asked in one call, ``predict_batch(images
+        (B, H, W, 3), instructions)`` or ``predict_siblings(policies, images, instructions)``, each
+        -> (B, K, 7); if that call raises or returns another shape, each row is asked on its own, so
+        a bad row fails only its episode."""
         answers: list[Any] = [None] * len(live)
         groups: dict[tuple, list[int]] = {}
         for k, slot in enumerate(live):
-            groups.setdefault((id(slot.policy), slot.image.shape), []).append(k)
+            family = getattr(slot.policy, "family", None) if hasattr(slot.policy, "predict_siblings") else None
+            key = ("siblings", id(family)) if family is not None else ("policy", id(slot.policy))
+            groups.setdefault(key + (slot.image.shape,), []).append(k)
         for rows in groups.values():
             policy = live[rows[0]].policy
             instructions = [live[k].job[1].instruction for k in rows]
             batch = None
-            if len(rows) > 1 and hasattr(policy, "predict_batch"):
+            if len(rows) > 1 and (hasattr(policy, "predict_batch") or hasattr(policy, "predict_siblings")):
+                images = np.stack([live[k].image for k in rows])
                 try:
-                    batch = np.asarray(policy.predict_batch(np.stack([live[k].image for k in rows]), instructions))
+                    if hasattr(policy, "predict_batch"):
+                        batch = np.asarray(policy.predict_batch(images, instructions))
+                    else:
+                        batch = np.asarray(policy.predict_siblings([live[k].policy for k in rows], images,
+                                                                   instructions))
                     if batch.ndim != 3 or batch.shape[0] != len(rows):
-                        raise ValueError(f"predict_batch returned shape {batch.shape} for {len(rows)} queries")
+                        raise ValueError(f"batched query returned shape {batch.shape} for {len(rows)} queries")
                 except Exception:
                     batch = None         # ask each row on its own: a bad row fails only its episode
             for j, k in enumerate(rows):
-                answers[k] = batch[j] if batch is not None else query_policy(policy, live[k].image, instructions[j])
+                answers[k] = batch[j] if batch is not None else query_policy(live[k].policy, live[k].image,
+                                                                             instructions[j])
         return answers
 
     def _finish(self, job: tuple, rec: dict[str, Any], frames: list[np.ndarray] | None) -> None:

@@ -106,7 +106,7 @@ def evaluate(objective: FinetuneObjective, data: Any, cfg: FinetuneConfig, norm:
     sums = torch.zeros(4, dtype=torch.float64)      # |err| model, |err| mean action, entries, gripper hits
     dims = torch.zeros(2, 7, dtype=torch.float64)   # the same two error sums per action dimension
     crop = cfg.augment.crop_scale if cfg.augment.enabled else 1.0
-    class_text = objective.model.encode_descriptions(objective.phrases) if fam.motion_classes else None
+    class_text = objective.model.encode_descriptions(objective.phrases, trim=True) if fam.motion_classes else None
     for batch in eval_batches(data, batch_size, cfg.eval_batches, coll):
         A = at_least_fp32(objective.embed(center_crop(batch["image"], crop).to(dev), batch["instruction"]))
         target, mask = batch["target"], batch["mask"]

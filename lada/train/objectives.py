@@ -68,7 +68,7 @@ class PretrainObjective(nn.Module):
         dev = images.device
         A = self.embed(images, batch["instruction"])
         if self.family.motion_classes:
-            class_text = self.model.encode_descriptions(self.phrases)           # (50, E)
+            class_text = self.model.encode_descriptions(self.phrases, trim=True)           # (50, E)
             return {"L_CL": self.clip_rt(A, class_text, batch["motion_class"].to(dev))}
         ids = {n: batch[n].to(dev).long() for n in PRIMITIVES}
         g_ids = [D.gather_nograd(ids[n]) for n in PRIMITIVES]                   # (N,) each
@@ -126,7 +126,7 @@ class FinetuneObjective(nn.Module):
         dev = images.device
         A = self.embed(images, batch["instruction"])
         if self.family.motion_classes:
-            class_text = self.model.encode_descriptions(self.phrases)
+            class_text = self.model.encode_descriptions(self.phrases, trim=True)
             return {"L_CL": self.clip_rt(A, class_text, batch["motion_class"].to(dev))}
         pred = at_least_fp32(self.model.predict_actions(A))                     # (n, K, 7)
         target = batch["target"].to(dev)                                       # (n, K, 7)

@@ -74,7 +74,7 @@ def evaluate(objective: PretrainObjective, data: Any, cfg: PretrainConfig, batch
     crop = cfg.augment.crop_scale if cfg.augment.enabled else 1.0
     class_text = None
     if objective.family.motion_classes:
-        class_text = model.encode_descriptions(objective.phrases)
+        class_text = model.encode_descriptions(objective.phrases, trim=True)
     coll = functools.partial(_collate, motion="motion_class" in objective.family.batch_extras)
     for batch in eval_batches(data, batch_size, cfg.eval_batches, coll):
         A = at_least_fp32(objective.embed(center_crop(batch["image"], crop).to(dev), batch["instruction"]))
