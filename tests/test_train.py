@@ -433,6 +433,7 @@ def test_soft_contrastive_paths_learn_where_the_primitives_are_visible(tmp_path)
         assert c["uniform"] == pytest.approx(math.log(16) - c["entropy"])
         assert 0 <= c["excess_ratio"] < 0.5, (name, c)
     assert h["retrieval_accuracy"] >= 2 * h["retrieval_majority"]
+    assert h["retrieval_majority"] < h["retrieval_heads_reference"] <= 1
     # the heads read the drawn primitives too: the similarity they imply learns part of the excess
     ref = h["contrastive"]["heads_reference"]
     assert ref["entropy"] == pytest.approx(h["contrastive"]["L_a"]["entropy"])
@@ -538,3 +539,21 @@ def test_every_profile_names_its_t_sne_datasets_among_its_pretraining_sources():
         names = p["embeddings"]["datasets"]
         assert names and set(names) <= set(p["pretrain"]["sources"]), f
     assert "--frames" not in (root / "dvc.yaml").read_text().split("embeddings:", 1)[1].split("deps:", 1)[0]
+
+
+def test_heads_retrieval_is_the_description_of_the_jointly_likeliest_classes():
+    import torch
+    from lada.train.pretraining import _heads_retrieval
+    y = {"translation": torch.tensor([0, 1, 1, 2]), "rotation": torch.tensor([0, 0, 0, 1]),
+         "gripper": torch.tensor([1, 0, 0, 1])}
+    own = torch.tensor([0, 1, 1, 2])                              # frames 1 and 2 share a description
+    sure = {n: torch.nn.functional.one_hot(v, 4).float() * 50 for n, v in y.items()}
+    assert _heads_retrieval(sure, y, own).tolist() == [0, 1, 1, 2]
+    # frame 0's translation head says 2 (logit 60) and its other heads (0, 1) at logit 50: its own
+    # description (0, 0, 1) misses translation by 60 nats, description 2 = (2, 1, 1) misses
+    # rotation by 50, description 1 = (1, 0, 0) misses two heads: the joint score picks 2
+    wrong = {n: v.clone() for n, v in sure.items()}
+    wrong["translation"][0] = torch.tensor([0.0, 0.0, 60.0, 0.0])
+    assert _heads_retrieval(wrong, y, own).tolist() == [2, 1, 1, 2]
+    flat = {n: torch.zeros(4, 4) for n in y}                      # no knowledge: every score ties
+    assert _heads_retrieval(flat, y, own).tolist() == [0, 0, 0, 0]

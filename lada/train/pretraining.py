@@ -67,7 +67,7 @@ def evaluate(objective: PretrainObjective, data: Any, cfg: PretrainConfig, batch
     sizes = spec.sizes()
     hist = {n: torch.zeros(sizes[n], dtype=torch.float64) for n in PRIMITIVES}
     hits = {n: torch.zeros(sizes[n], dtype=torch.float64) for n in PRIMITIVES}     # per-class correct
-    counts = torch.zeros(5, dtype=torch.float64)       # samples, retrieval hits, retrieval majority, class hits, ·
+    counts = torch.zeros(5, dtype=torch.float64)       # samples, retrieval hits, majority, class hits, heads' hits
     class_hist = torch.zeros(50, dtype=torch.float64)
     contrastive = torch.zeros(6, dtype=torch.float64)  # per-row sums (loss, entropy, ln N) of L_a, L_m
     reference = torch.zeros(1, dtype=torch.float64)    # per-row sum of the heads' reference loss
@@ -104,6 +104,8 @@ def evaluate(objective: PretrainObjective, data: Any, cfg: PretrainConfig, batch
         counts[0] += len(own)
         counts[1] += (sims.argmax(1).cpu() == own).sum()
         counts[2] += torch.bincount(own).max()
+        if class_text is None:
+            counts[4] += (_heads_retrieval(logits, y, own) == own).sum()
     flat = torch.cat([counts, contrastive, reference, class_hist] + [hist[n] for n in PRIMITIVES]
                      + [hits[n] for n in PRIMITIVES])
     flat = D.sum_over_ranks(flat)
@@ -128,6 +130,7 @@ def evaluate(objective: PretrainObjective, data: Any, cfg: PretrainConfig, batch
         out["class_majority"] = float(class_hist.max()) / total
         out["contrastive"] = {"L_CL": excess_summary(*contrastive[:3], int(total))}
     else:
+        out["retrieval_heads_reference"] = float(counts[4]) / total
         out["contrastive"] = {"L_a": excess_summary(*contrastive[:3], int(total)),
                               "L_m": excess_summary(*contrastive[3:], int(total)),
                               # both paths share the targets S, so one reference serves them
@@ -146,6 +149,19 @@ def _contrastive_sums(objective: PretrainObjective, A: torch.Tensor, batch: dict
     l_a = float(soft_info_nce_rows(A, A, S, objective.temperature).sum())
     l_m = float(soft_info_nce_rows(A, P, S, objective.temperature).sum())
     return [l_a, H, log_n, l_m, H, log_n]
+
+
+def _heads_retrieval(logits: dict[str, torch.Tensor], y: dict[str, torch.Tensor], own: torch.Tensor) -> torch.Tensor:
+    """One held-out batch -> (n,) the description each frame's own primitive heads would retrieve:
+    among the batch's U distinct descriptions (``own`` (n,) indexes them; a description names one
+    (translation, rotation, gripper) triple), the one of highest joint log-probability
+    ``Σ_head log p_head(its class)``. The retrieval top-1 within reach of what the embedding knows
+    about an unseen frame's primitives, measured through the heads, as the heads' reference of the
+    contrastive losses is for their excess."""
+    # one frame of each description (any: frames of one description share their three classes)
+    first = torch.zeros(int(own.max()) + 1, dtype=torch.long).scatter_(0, own, torch.arange(len(own)))
+    score = sum(torch.log_softmax(at_least_fp32(logits[n]), dim=1).cpu()[:, y[n][first]] for n in PRIMITIVES)  # (n, U)
+    return score.argmax(1)
 
 
 def _heads_reference_sum(objective: PretrainObjective, logits: dict[str, torch.Tensor],
