@@ -346,6 +346,43 @@ stages:
         - reports/metrics/mimicgen_multitask@${item}.json:
             cache: false
 
+  eval_robustness:                         # the robustness table (docs/robustness.md)
+    foreach: ${variants}
+    do:
+      cmd: lada eval_robustness --variant ${item} --out data/eval/robustness
+      deps:
+        - models/finetune/${item}-libero
+        - reports/metrics/eval_libero@${item}.json
+        - lada/sim
+        - lada/policy.py
+        - lada/hashing.py
+        - lada/stats.py
+        - lada/model.py
+        - lada/train
+        - lada/variants.py
+        - lada/baselines/clip_rt.py
+        - lada/losses.py
+        - lada/soft_labels.py
+        - lada/primitives.py
+        - lada/actions.py
+        - lada/data/frames.py
+        - lada/data/schema.py
+        - lada/data/rlds.py                # the experts' block: lada.sim.demos.report
+        - lada/data/rlds_features.py
+        - lada/data/tfrecord_io.py
+        - pipeline/stages/robustness.py
+        - pipeline/stages/evaluate.py
+      params:
+        - profile
+        - render
+        - robustness
+        - eval.libero
+      outs:
+        - data/eval/robustness/${item}
+      metrics:
+        - reports/metrics/eval_robustness@${item}.json:
+            cache: false
+
   embeddings:                              # the t-SNE figure
     cmd: lada embeddings --checkpoint models/pretrain/lada/model.pt   # frames: params embeddings.datasets
     deps:
@@ -382,6 +419,7 @@ stages:
       - reports/metrics
       - reports/curves
       - lada/report.py
+      - lada/report_robustness.py
       - lada/variants.py
       - lada/soft_labels.py
       - lada/baselines/clip_rt.py

@@ -212,6 +212,13 @@ generalization:                  # LIBERO-Goal (paper §4.3); the held-out instr
   ratios: [0, 100]               # the ratios evaluated (paper: 0, 20, 50, 100)
   trials: 20                     # init states per held-out instruction: 20 episodes a bar
 
+robustness:                      # eval_robustness@<variant> (docs/robustness.md): Table 1's model on
+  trials: 5                      # Table 1's tasks (eval.libero.tasks), init states 0-4 of each: 4 x 5 = 20
+                                 # episodes a cell, paired with the same episodes of eval_libero@<variant>
+  families:                      # name -> {pro: LIBERO-PRO perturbation} | {perturb: "family:magnitude"}
+    swap: {pro: swap}            # object positions swapped (the paper's real-robot "object pose, box placement")
+    light: {perturb: "light:0.5"}   # every light scaled by a factor in [0.5, 1.5] (its "lighting")
+
 embeddings:                      # the t-SNE figure: held-out frames of these pretraining datasets
   datasets: [libero_90, Stack_D0, StackThree_D0, Threading_D0, Coffee_D0]
 

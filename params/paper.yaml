@@ -133,6 +133,13 @@ eval:                            # the paper's protocol: every task, 50 trials e
 generalization:
   ratios: [0, 20, 50, 100]       # every ratio evaluated
   trials: 50
+robustness:                      # every LIBERO-PRO perturbation and two visual families, 50 init states a task
+  trials: 50
+  families:
+    +object: {pro: object}
+    +lan: {pro: lan}
+    +task: {pro: task}
+    +camera: {perturb: "camera:0.05"}
 embeddings:
   datasets: [fractal20220817_data, bridge_orig, taco_play, furniture_bench]   # the OXE pretraining corpus
 mimicgen_variants: [lada, no_scl, no_aw, clip_rt]   # Table 2: every variant on MimicGen

@@ -77,6 +77,7 @@ eval:
     trials: 1
     +protocol: {max_steps: 24}
 generalization: {trials: 1}
+robustness: {trials: 1}          # one episode a family (eval.libero's one)
 embeddings:
   datasets: [libero_goal, Stack_D0]
 multitask:

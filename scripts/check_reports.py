@@ -112,7 +112,9 @@ def check(root: Path) -> list[str]:
                 _check_curve(p, problems)
             elif p.suffix == ".png" and p.read_bytes()[:8] != PNG:
                 problems.append(f"{p}: not a PNG")
-    for t in TABLES:
+    # the robustness table where the DAG has its stage (a run of an older dvc.yaml has none)
+    robust = ("robustness",) if any(n.startswith("eval_robustness@") for n in stages) else ()
+    for t in TABLES + robust:
         _check_table(root / "reports" / "tables" / f"{t}.md", str(params.get("profile")), problems)
     for fig in sorted((root / "reports" / "figures").glob("*.png")):
         if fig.read_bytes()[:8] != PNG or fig.stat().st_size < 1024:

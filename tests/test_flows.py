@@ -291,8 +291,10 @@ STAGE_CODE = {
     "eval_mimicgen": ["lada/sim/rollout.py", "lada/policy.py", "pipeline/stages/evaluate.py"],
     "eval_generalization": ["lada/sim/rollout.py", "lada/policy.py", "pipeline/stages/studies.py", "pipeline/stages/evaluate.py"],
     "mimicgen_multitask": ["lada/sim/rollout.py", "lada/policy.py", "pipeline/stages/studies.py", "pipeline/stages/evaluate.py"],
+    "eval_robustness": ["lada/sim/rollout.py", "lada/sim/demos.py", "lada/policy.py", "pipeline/stages/robustness.py",
+                        "pipeline/stages/evaluate.py"],
     "embeddings": ["lada/embeddings.py", "pipeline/stages/embeddings.py"],
-    "tables": ["lada/report.py", "pipeline/stages/report.py"],
+    "tables": ["lada/report.py", "lada/report_robustness.py", "pipeline/stages/report.py"],
 }
 
 

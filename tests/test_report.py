@@ -199,7 +199,8 @@ def test_lada_tables_cli_writes_every_output_and_logs_them(tmp_path, monkeypatch
                                  "--out", str(tmp_path / "reports")])
     assert r.exit_code == 0, r.output + repr(r.exception)
     for rel in ["tables/libero.md", "tables/libero.tex", "tables/mimicgen.md", "tables/mimicgen.tex",
-                "tables/ablation.md", "tables/ablation.tex", "figures/generalization.png",
+                "tables/ablation.md", "tables/ablation.tex", "tables/robustness.md", "tables/robustness.tex",
+                "figures/generalization.png",
                 "figures/mimicgen_multitask.png", "figures/curves_pretrain.png"]:
         assert (tmp_path / "reports" / rel).stat().st_size > 0, rel
     md = (tmp_path / "reports/tables/libero.md").read_text()
@@ -209,7 +210,7 @@ def test_lada_tables_cli_writes_every_output_and_logs_them(tmp_path, monkeypatch
         (run_id, name), = db.execute("select run_uuid, name from runs").fetchall()
     assert name == "tables"
     arts = sorted(p.name for p in (tmp_path / "mlartifacts").glob(f"{run_id}/artifacts/*/*"))
-    assert "libero.tex" in arts and "generalization.png" in arts and len(arts) == 9
+    assert "libero.tex" in arts and "robustness.md" in arts and "generalization.png" in arts and len(arts) == 11
 
 
 @pytest.mark.slow
@@ -217,17 +218,12 @@ def test_eval_stage_summary_feeds_the_tables(tmp_path, monkeypatch):
     """`lada eval` on a real (tiny) checkpoint and one short MimicGen rollout, then `lada tables`:
     the evaluator's summary format is what the report reads."""
     import sys
-    import torch
     from typer.testing import CliRunner
     from pipeline.cli import app
     sys.path.insert(0, str(Path(__file__).parent))
-    from train_fixtures import FinetuneItems
-    from lada.train import FinetuneConfig, finetune
+    from train_fixtures import tiny_l1_checkpoint
 
-    torch.set_num_threads(1)
-    finetune(FinetuneConfig(objective="l1", model={"chunk": 4}, batch_size=8, steps=2, eval_every=100,
-                            eval_batches=1, checkpoint_every=100, optim={"warmup_steps": 1}),
-             tmp_path / "ft", train_data=FinetuneItems(16, chunk=4), heldout_data=FinetuneItems(8, chunk=4, seed=1))
+    tiny_l1_checkpoint(tmp_path / "ft")
     (tmp_path / "params.yaml").write_text(
         "profile: test (tiny)\nvariants: [lada]\n"
         "eval: {mimicgen: {trials: 1, workers: 0, protocol: {max_steps: 8, num_wait_steps: 2}}}\n")

@@ -7,6 +7,8 @@ direction and gripper), so a model can learn the primitives from pixels.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import torch
 from torch.utils.data import Dataset
@@ -136,3 +138,15 @@ def write_frames(directory, episodes: int = 6, steps: int = 8, size: int = 32, s
     out.mkdir(parents=True, exist_ok=True)
     pq.write_table(table, out / "part-00000.parquet", row_group_size=2 * steps)
     (out / "stats.json").write_text(json.dumps(compute_stats(act)))
+
+
+def tiny_l1_checkpoint(directory, chunk: int = 4):
+    """A two-step L1 fine-tune on the synthetic items: the smallest real policy checkpoint, for the
+    tests that drive `lada eval` and the stages after it. Returns its ``model.pt``."""
+    from lada.train import FinetuneConfig, finetune
+
+    torch.set_num_threads(1)
+    finetune(FinetuneConfig(objective="l1", model={"chunk": chunk}, batch_size=8, steps=2, eval_every=100,
+                            eval_batches=1, checkpoint_every=100, optim={"warmup_steps": 1}),
+             directory, train_data=FinetuneItems(16, chunk=chunk), heldout_data=FinetuneItems(8, chunk=chunk, seed=1))
+    return Path(directory) / "model.pt"

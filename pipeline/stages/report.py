@@ -43,6 +43,8 @@ def tables(
         metrics = [m for m in metrics if written_by_dag(Path(m["_file"]))]
         csvs = [c for c in csvs if written_by_dag(c)]
         written = Rp.write_tables(metrics, out, vs, per_table)
+        from lada.report_robustness import write_robustness
+        written += write_robustness(metrics, out, vs)
         figs = out / "figures"
         written.append(Rp.plot_generalization(metrics, figs / "generalization.png"))
         written.append(Rp.plot_mimicgen_multitask(metrics, figs / "mimicgen_multitask.png"))

@@ -1,0 +1,138 @@
+"""The robustness table (``reports/tables/robustness.{md,tex}``) from the ``eval_robustness@<variant>``
+summaries (``benchmark: robustness``; pipeline/stages/robustness.py writes them).
+
+One row per variant, two columns per perturbation family: the success rate under it (Wilson 95%
+interval) and perturbed − unperturbed on the same episodes (same task and init index, Newcombe's
+paired interval), then one row of the scripted experts on the same perturbed episodes, so a
+reader sees whether the perturbed task stays solvable. Everything here is measured by this
+project; the paper reports no such table.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+from lada.report import DASH, _atomic_write, _by_variant, _md, _md_cell, _source, _tex_cell, _tex_escape, rate_from_block
+from lada.variants import get_variant
+
+TITLE = "Table R (this project's, not the paper's): Table 1's LIBERO tasks under perturbation, success rate (%)"
+LABEL = "tab:robustness"
+EXPERT = "Scripted expert"
+
+
+def _family_text(spec: Mapping[str, str]) -> str:
+    return f"LIBERO-PRO `{spec['pro']}` suites" if "pro" in spec else f"visual `{spec['perturb']}`"
+
+
+def _drop_text(block: Mapping[str, Any] | None) -> str:
+    if not block:
+        return DASH
+    d = block["drop"]
+    lo, hi = d["ci95"]
+    return f"{d['diff']:+.1f} [{lo:+.1f}, {hi:+.1f}] (n={d['episodes']})"
+
+
+def _order(m: Mapping[str, Any]) -> list[str]:
+    """A summary's families in params order: its JSON is written with sorted keys, so the order is
+    kept beside them (``family_order``)."""
+    order = list(m.get("family_order") or m["families"])
+    if sorted(order) != sorted(m["families"]):
+        raise ValueError(f"{m.get('_file')}: family_order {order} does not name its families {sorted(m['families'])}")
+    return order
+
+
+def robustness_rows(metrics: Sequence[Mapping[str, Any]], variants: Sequence[str]
+                    ) -> tuple[list[str], dict[str, Mapping[str, str]], list[tuple[str, str, list[str]]]]:
+    """(families in order, their specs, rows as (label, source, cells)): per variant a rate and a
+    drop cell per family, then the experts' row. Families are those of the first summary; a summary
+    with other families is an error naming its file (two runs of different params)."""
+    found = _by_variant(metrics, "robustness")
+    present = [v for v in variants if v in found]
+    if not present:
+        return [], {}, []
+    first = found[present[0]]
+    families = _order(first)
+    specs = {f: first["families"][f]["spec"] for f in families}
+    rows: list[tuple[str, str, list[str]]] = []
+    for v in present:
+        m = found[v]
+        if _order(m) != families or any(m["families"][f]["spec"] != specs[f] for f in families):
+            raise ValueError(f"{m.get('_file')}: perturbation families {list(m['families'])} differ from "
+                             f"{first.get('_file')}'s {families}")
+        cells: list[str] = []
+        for f in families:
+            b = m["families"][f]
+            cells += [_md_cell(rate_from_block(b["overall"], f"{m.get('_file')}: {f}")), _drop_text(b)]
+        rows.append((get_variant(v).label, _source(m), cells))
+    expert = [c for f in families
+              for c in (_md_cell(rate_from_block(first["families"][f]["expert"], f"expert {f}")), "")]
+    rows.append((EXPERT, "measured · the same perturbed episodes", expert))
+    return families, specs, rows
+
+
+def _notes(families: list[str], specs: Mapping[str, Mapping[str, str]], metrics: Sequence[Mapping[str, Any]]) -> list[str]:
+    ns = sorted({int(b["overall"]["episodes"]) for m in metrics if m.get("benchmark") == "robustness"
+                 for b in m["families"].values()})
+    return ["Cells: success rate % (Wilson 95% interval) under the family; Δ: perturbed − unperturbed success on the "
+            "same episodes (same task and init index; the unperturbed ones are the row's Table 1 episodes), "
+            "percentage points, Newcombe's paired 95% interval (method 10), n = paired episodes.",
+            "Families: " + "; ".join(f"{f} = {_family_text(specs[f])}" for f in families)
+            + " (docs/robustness.md).",
+            f"Episodes per measured cell: {', '.join(map(str, ns))}.",
+            "Scripted expert: the same perturbed episodes rolled out by the privileged-state experts; a visual "
+            "family changes no simulator state, so there they are the unperturbed episodes.",
+            "Measured by this project at small scale; the paper reports no such table."]
+
+
+def render_markdown(metrics: Sequence[Mapping[str, Any]], variants: Sequence[str]) -> str:
+    families, specs, rows = robustness_rows(metrics, variants)
+    lines = [f"### {TITLE}", ""]
+    if not rows:
+        return "\n".join(lines + [f"{DASH} not measured: no eval_robustness summary."]) + "\n"
+    head = ["Model", "Source"] + [h for f in families for h in (f, f"Δ {f} (paired, pp)")]
+    lines += ["| " + " | ".join(head) + " |", "|:--|:--|" + "|".join(["--:"] * 2 * len(families)) + "|"]
+    for label, source, cells in rows:
+        name = f"**{_md(label)}**" + ("" if label == EXPERT else " (ours)")
+        lines.append("| " + " | ".join([name, _md(source), *cells]) + " |")
+    return "\n".join(lines + [""] + [f"- {n}" for n in _notes(families, specs, metrics)]) + "\n"
+
+
+def render_latex(metrics: Sequence[Mapping[str, Any]], variants: Sequence[str]) -> str:
+    families, specs, rows = robustness_rows(metrics, variants)
+    found = _by_variant(metrics, "robustness")
+    ncols = 2 + 2 * len(families)
+    out = ["\\begin{table}[t]", "\\centering", f"\\caption{{{_tex_escape(TITLE)}}}", f"\\label{{{LABEL}}}",
+           "\\small", "\\setlength{\\tabcolsep}{3pt}", f"\\begin{{tabular}}{{ll{'c' * 2 * len(families)}}}", "\\toprule",
+           " & ".join(f"\\textbf{{{_tex_escape(h)}}}" for h in
+                      ["Model", "Source"] + [h for f in families for h in (f, f"Δ {f}")]) + " \\\\", "\\midrule"]
+    present = [v for v in variants if v in found]
+    for i, (label, source, _cells) in enumerate(rows):
+        if i < len(present):
+            m = found[present[i]]
+            cells = [c for f in families for c in (_tex_cell(rate_from_block(m["families"][f]["overall"])),
+                                                    f"{{\\scriptsize {_tex_escape(_drop_text(m['families'][f]))}}}")]
+        else:
+            first = found[present[0]]
+            cells = [c for f in families for c in (_tex_cell(rate_from_block(first["families"][f]["expert"])), "")]
+        out.append(" & ".join([f"\\textbf{{{_tex_escape(label)}}}" + ("" if label == EXPERT else " (ours)"), f"{{\\scriptsize {_tex_escape(source)}}}", *cells])
+                   + " \\\\")
+    notes = " ".join(_tex_escape(n.replace("`", "")) for n in _notes(families, specs, metrics)) if rows else \
+        "not measured: no eval\\_robustness summary."
+    out += ["\\bottomrule", "\\end{tabular}", f"\\par\\smallskip\\parbox{{0.95\\linewidth}}{{\\footnotesize {notes}}}",
+            "\\end{table}"]
+    assert all(line.count("&") == ncols - 1 for line in out if line.endswith("\\\\")), out
+    return "\n".join(out) + "\n"
+
+
+def write_robustness(metrics: Sequence[Mapping[str, Any]], out_dir: str | os.PathLike[str],
+                     variants: Sequence[str]) -> list[Path]:
+    """``<out_dir>/tables/robustness.{md,tex}``; returns the paths."""
+    paths = []
+    for ext, text in (("md", render_markdown(metrics, variants)), ("tex", render_latex(metrics, variants))):
+        p = Path(out_dir) / "tables" / f"robustness.{ext}"
+        _atomic_write(p, text)
+        paths.append(p)
+    return paths
+
