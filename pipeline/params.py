@@ -399,10 +399,13 @@ BENCHMARK_KEYS = ("libero", "mimicgen")
 
 def benchmark_of(suite: str) -> str:
     """``libero`` for a LIBERO suite (``libero_*``), ``mimicgen`` for a MimicGen variant
-    (``<Task>_D<k>``), by name: stages that never simulate need not import the simulators."""
+    (``<Task>_D<k>``) and for the real-robot twin's suites (MimicGen's table and protocol), by
+    name: stages that never simulate need not import the simulators."""
+    from lada.sim.base import TWIN_SUITES       # the registry's names only: no simulator
+
     if suite.startswith("libero_"):
         return "libero"
-    if re.fullmatch(r"[A-Za-z]+_D\d+", suite):
+    if re.fullmatch(r"[A-Za-z]+_D\d+", suite) or suite in TWIN_SUITES:
         return "mimicgen"
     raise ValueError(f"suite {suite!r} is neither a LIBERO suite nor a MimicGen variant")
 

@@ -125,3 +125,48 @@ def test_the_stage_pairs_a_perturbed_evaluation_with_the_unperturbed_one_and_tab
     row = next(ln for ln in md.splitlines() if ln.startswith("| **LaDA** (ours)"))
     assert "measured · test (tiny) · " in row and row.count("(n=2)") == 2
     assert "| **Scripted expert** |" in md
+
+
+def test_twin_families_name_a_twin_suite_or_a_visual_family_and_pair_with_the_nominal_episodes():
+    got = S.parse_families({"object_pose": {"suite": "CubeInBox_pose"}, "lighting": {"perturb": "light:0.5"}},
+                           S.TWIN_FAMILY_KINDS, "twin.families")
+    assert S.family_suites(got["object_pose"], ["CubeInBox"]) == ["CubeInBox_pose"]
+    assert S.family_suites(got["lighting"], ["CubeInBox"]) == ["CubeInBox"]
+    for bad, words in [({"x": {"suite": "Stack_D0"}}, ["twin.families.x", "CubeInBox_box"]),
+                       ({"x": {"pro": "swap"}}, ["twin.families.x", "exactly one of ('suite', 'perturb')"])]:
+        with pytest.raises(ValueError) as e:
+            S.parse_families(bad, S.TWIN_FAMILY_KINDS, "twin.families")
+        assert all(w in str(e.value) for w in words), (bad, str(e.value))
+    with pytest.raises(ValueError, match="robustness.families.x"):
+        S.parse_families({"x": {"suite": "CubeInBox_pose"}})          # LIBERO's families take no twin suite
+    nominal = {f"CubeInBox/0/{i}": 1 for i in range(4)}
+    b = S.paired_block({f"CubeInBox_pose/0/{i}": int(i < 2) for i in range(4)}, nominal, "twin",
+                       base=lambda k: f"CubeInBox/{k.split('/', 1)[1]}")
+    assert b["drop"]["diff"] == pytest.approx(-50.0) and b["unperturbed"]["successes"] == 4
+
+
+def test_the_twin_table_has_a_nominal_column_and_follows_table_r():
+    def twin(variant):
+        m = _summary(variant, 14, 9)
+        m["families"] = {"object_pose": {**m["families"]["swap"], "spec": {"suite": "CubeInBox_pose"}},
+                         "lighting": {**m["families"]["light"], "spec": {"perturb": "light:0.5"}}}
+        m.update(benchmark="twin", family_order=["object_pose", "lighting"], _file=f"eval_twin@{variant}.json",
+                 nominal={"episodes": 20, "successes": 16, "success_rate": 0.8, "ci95": [0.58, 0.92]})
+        return m
+
+    md = RR.render_markdown([twin("lada")], ["lada"], RR.TWIN)
+    head = next(line for line in md.splitlines() if line.startswith("| Model"))
+    assert head.split(" | ")[2:5] == ["nominal", "object_pose", "Δ object_pose (paired, pp)"]
+    row = next(line for line in md.splitlines() if line.startswith("| **LaDA**"))
+    assert row.split(" | ")[2].startswith("80.0 (") and "scene `CubeInBox_pose`" in md and "init index" in md
+    expert = next(line for line in md.splitlines() if line.startswith("| **Scripted expert**"))
+    assert expert.count("95.0 (") == 3                                # nominal (the visual family's) + 2 families
+    tex = RR.render_latex([twin("lada")], ["lada"], RR.TWIN)
+    assert "\\label{tab:twin}" in tex and tex.count("\\\\\n") == 3
+    import tempfile
+    with tempfile.TemporaryDirectory() as d:
+        (md_path, tex_path) = RR.write_robustness([_summary("lada", 4, 12), twin("lada")], d, ["lada"])
+        text = md_path.read_text()
+        assert text.index("### Table R ") < text.index("### Table R2") and tex_path.read_text().count("\\begin{table}") == 2
+        (md_path, _) = RR.write_robustness([_summary("lada", 4, 12)], d, ["lada"])
+        assert "Table R2" not in md_path.read_text()                 # no twin summary: Table R alone

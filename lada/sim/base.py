@@ -144,4 +144,7 @@ LIBERO_PRO_SUITES = [f"{b}_{p}" for b in LIBERO_PRO_BASES for p in LIBERO_PRO_PE
 MIMICGEN_VARIANTS = ["Coffee_D0", "Coffee_D1", "Stack_D0", "Stack_D1", "StackThree_D0", "StackThree_D1",
                      "Threading_D0", "ThreePieceAssembly_D0", "ThreePieceAssembly_D1"]
 declare_suites("lada.sim.libero", LIBERO_SUITES + LIBERO_PRO_SUITES)
-declare_suites("lada.sim.mimicgen", MIMICGEN_VARIANTS)
+# The real-robot experiment's twin (lada.sim.mimicgen.cube_box): the nominal scene and the two
+# variation families that move things, each its own init-state distribution, on MimicGen's protocol.
+TWIN_SUITES = ["CubeInBox", "CubeInBox_pose", "CubeInBox_box"]
+declare_suites("lada.sim.mimicgen", MIMICGEN_VARIANTS + TWIN_SUITES)

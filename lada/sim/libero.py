@@ -167,25 +167,10 @@ class LiberoEnv(RobosuiteSceneMixin):
         self._reset_raw()
         self._env.set_init_state(self.init_states[init_index])
         self.init_index = init_index
-        if self._perturber is not None:     # restore the model's visual fields, then this episode's draw
-            self._perturber.apply(self.task.suite, self.task.task_id, init_index)
+        self._perturb_episode(init_index)
 
-    def set_perturbation(self, perturb: Any, seed: int) -> None:
-        """Visual perturbations (``"family:magnitude"``, :mod:`lada.sim.perturb`) of the episodes that
-        :meth:`reset` starts from now on, each drawn from (suite, task id, init index, ``seed``).
-        Only visual model fields change; none (``()``) restores the model's own at the next reset."""
-        if not perturb and self._perturber is None:
-            return
-        if self._perturber is None:
-            import mujoco
-
-            from lada.sim.perturb import Perturber, VisualScene, scene_geoms
-
-            m = self.sim.model._model
-            table, objects = scene_geoms(m, [o.root_body for o in self.raw.objects_dict.values()])
-            cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, self.render_cfg.camera)
-            self._perturber = Perturber(VisualScene(m, cam, table, objects))
-        self._perturber.configure(perturb, seed)
+    def _movable_bodies(self) -> list[str]:
+        return [o.root_body for o in self.raw.objects_dict.values()]
 
     def reset_random(self, seed: int) -> None:
         """A fresh scene from the task's own placement sampler (numpy global RNG), seeded.
@@ -208,8 +193,7 @@ class LiberoEnv(RobosuiteSceneMixin):
             for r, noise in zip(robots, saved):
                 r.initialization_noise = noise
         self.init_index = None
-        if self._perturber is not None:     # demonstration scenes are never perturbed
-            self._perturber.restore()
+        self._perturb_episode(None)          # demonstration scenes are never perturbed
 
     def get_scene(self) -> np.ndarray:
         """Fixture poses (F*7,) float64: body_pos (3) + body_quat (4) of each fixture, in fixtures_dict order.

@@ -47,7 +47,7 @@ class _EnvCache:
         if setter is not None:
             setter(perturb, proto.seed)
         elif perturb:
-            raise ValueError(f"{task.suite}: visual perturbations are implemented for LIBERO scenes only")
+            raise ValueError(f"{task.suite}: its env has no set_perturbation (visual perturbations need a robosuite scene)")
         return self.env
 
     def drop(self) -> None:

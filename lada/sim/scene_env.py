@@ -1,10 +1,13 @@
 """What every robosuite-backed SimEnv shares (LIBERO and the MimicGen family): the flat MuJoCo
-state, the robot's proprioception, the render counter and closing. A subclass provides ``sim``
-(robosuite's MjSim), ``raw`` (the robosuite env), ``_env`` (what it closes) and ``_renderer``."""
+state, the robot's proprioception, the visual perturbations, the render counter and closing. A
+subclass provides ``sim`` (robosuite's MjSim), ``raw`` (the robosuite env), ``_env`` (what it
+closes), ``_renderer``, ``render_cfg``, ``task`` and ``_movable_bodies()`` (the bodies whose colour
+``object_color`` perturbs)."""
 
 from __future__ import annotations
 
 import contextlib
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -105,6 +108,33 @@ class RobosuiteSceneMixin:
                 policy_step = False
         env.cur_time += env.control_timestep
         env._post_action(action)
+
+    _perturber: Any = None          # lada.sim.perturb.Perturber, built by set_perturbation
+
+    def set_perturbation(self, perturb: Any, seed: int) -> None:
+        """Visual perturbations (``"family:magnitude"``, :mod:`lada.sim.perturb`) of the episodes that
+        :meth:`reset` starts from now on, each drawn from (suite, task id, init index, ``seed``).
+        Only visual model fields change; none (``()``) restores the model's own at the next reset."""
+        if not perturb and self._perturber is None:
+            return
+        if self._perturber is None:
+            from lada.sim.perturb import Perturber, VisualScene, scene_geoms
+
+            m = self.sim.model._model
+            table, objects = scene_geoms(m, self._movable_bodies())
+            cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, self.render_cfg.camera)
+            self._perturber = Perturber(VisualScene(m, cam, table, objects))
+        self._perturber.configure(perturb, seed)
+
+    def _perturb_episode(self, init_index: int | None) -> None:
+        """At a reset: the model's own visual fields, then the draw of evaluation episode
+        ``init_index`` (None: a demonstration scene, never perturbed)."""
+        if self._perturber is None:
+            return
+        if init_index is None:
+            self._perturber.restore()
+        else:
+            self._perturber.apply(self.task.suite, self.task.task_id, init_index)
 
     @property
     def renders(self) -> int:

@@ -26,10 +26,13 @@ DEFAULT_SUITES = {"libero": ["libero_spatial", "libero_object", "libero_goal", "
 
 def _suites_for(benchmark: str, suites: list[str] | None, section: dict[str, Any]) -> list[str]:
     """The suites to evaluate: ``--suites``, else params ``eval.<benchmark>.suites``, else the default
-    four. LIBERO-PRO suites (``libero_goal_swap``, ...) are LIBERO suites with their base suite's protocol."""
-    from lada.sim.base import LIBERO_PRO_SUITES, LIBERO_SUITES, MIMICGEN_VARIANTS
-    known = list(LIBERO_SUITES) + list(LIBERO_PRO_SUITES) if benchmark == "libero" else list(MIMICGEN_VARIANTS)
-    chosen = list(suites or section.get("suites") or DEFAULT_SUITES.get(benchmark, known))
+    four. LIBERO-PRO suites (``libero_goal_swap``, ...) are LIBERO suites with their base suite's protocol;
+    the real-robot twin's (``CubeInBox``, ...) are MimicGen suites, with MimicGen's."""
+    from lada.sim.base import LIBERO_PRO_SUITES, LIBERO_SUITES, MIMICGEN_VARIANTS, TWIN_SUITES
+    known = (list(LIBERO_SUITES) + list(LIBERO_PRO_SUITES) if benchmark == "libero"
+             else list(MIMICGEN_VARIANTS) + list(TWIN_SUITES))
+    default = DEFAULT_SUITES.get(benchmark) or list(MIMICGEN_VARIANTS)     # the twin's only when named
+    chosen = list(suites or section.get("suites") or default)
     bad = [s for s in chosen if s not in known]
     if bad:
         raise typer.BadParameter(f"suites {bad} are not {benchmark} suites; known: {', '.join(known)}")
@@ -48,8 +51,6 @@ def _perturbations(benchmark: str, perturb: list[str] | None, section: dict[str,
         chosen = canonical(spec)
     except ValueError as e:
         _fail(f"--perturb: {e}")
-    if chosen and benchmark != "libero":
-        _fail(f"--perturb: visual perturbations are implemented for LIBERO scenes only, not {benchmark}")
     if chosen:
         section["protocol"] = {**proto, "perturb": list(chosen)}
     return chosen

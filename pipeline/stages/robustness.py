@@ -26,43 +26,52 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any, Mapping, Optional
+from typing import Any, Callable, Mapping, Optional
 
 import typer
 
-FAMILY_KINDS = ("pro", "perturb")
+FAMILY_KINDS = ("pro", "perturb")             # robustness.families: LIBERO-PRO suites or a visual family
+TWIN_FAMILY_KINDS = ("suite", "perturb")      # twin.families: another scene distribution or a visual family
 
 
-def parse_families(spec: Any) -> dict[str, dict[str, str]]:
-    """params ``robustness.families`` -> {name: {"pro": perturbation} | {"perturb": "family:magnitude"}},
-    checked: each entry names exactly one kind, a known LIBERO-PRO perturbation or a valid visual
-    spec (canonical form). ValueError names the entry."""
-    from lada.sim.base import LIBERO_PRO_PERTURBATIONS
+def parse_families(spec: Any, kinds: tuple[str, ...] = FAMILY_KINDS, where: str = "robustness.families"
+                   ) -> dict[str, dict[str, str]]:
+    """params ``robustness.families`` (or ``twin.families``) -> {name: {kind: value}}, checked: each
+    entry names exactly one of ``kinds``: ``pro``, a known LIBERO-PRO perturbation; ``suite``, a
+    registered suite of the twin; ``perturb``, a valid visual spec (canonical form). ValueError
+    names the entry."""
+    from lada.sim.base import LIBERO_PRO_PERTURBATIONS, TWIN_SUITES
     from lada.sim.perturb import canonical
 
     if not isinstance(spec, Mapping) or not spec:
-        raise ValueError(f"robustness.families must map names to perturbations, got {spec!r}")
+        raise ValueError(f"{where} must map names to perturbations, got {spec!r}")
     out: dict[str, dict[str, str]] = {}
     for name, entry in spec.items():
-        if not isinstance(entry, Mapping) or len(entry) != 1 or next(iter(entry)) not in FAMILY_KINDS:
-            raise ValueError(f"robustness.families.{name}: give exactly one of {FAMILY_KINDS}, got {entry!r}")
+        if not isinstance(entry, Mapping) or len(entry) != 1 or next(iter(entry)) not in kinds:
+            raise ValueError(f"{where}.{name}: give exactly one of {kinds}, got {entry!r}")
         kind, value = next(iter(entry.items()))
         if kind == "pro":
             if value not in LIBERO_PRO_PERTURBATIONS:
-                raise ValueError(f"robustness.families.{name}: pro must be one of {list(LIBERO_PRO_PERTURBATIONS)}, "
-                                 f"got {value!r}")
+                raise ValueError(f"{where}.{name}: pro must be one of {list(LIBERO_PRO_PERTURBATIONS)}, got {value!r}")
             out[str(name)] = {"pro": str(value)}
+        elif kind == "suite":
+            if value not in TWIN_SUITES:
+                raise ValueError(f"{where}.{name}: suite must be one of {TWIN_SUITES}, got {value!r}")
+            out[str(name)] = {"suite": str(value)}
         else:
             chosen = canonical(value)
             if len(chosen) != 1:
-                raise ValueError(f"robustness.families.{name}: one visual perturbation per family, got {value!r}")
+                raise ValueError(f"{where}.{name}: one visual perturbation per family, got {value!r}")
             out[str(name)] = {"perturb": chosen[0]}
     return out
 
 
 def family_suites(family: Mapping[str, str], suites: list[str]) -> list[str]:
-    """The suites a family evaluates: the LIBERO-PRO version of each base suite, or the base suites."""
-    return [f"{s}_{family['pro']}" for s in suites] if "pro" in family else list(suites)
+    """The suites a family evaluates: the LIBERO-PRO version of each base suite, the twin's named
+    suite, or the base suites."""
+    if "pro" in family:
+        return [f"{s}_{family['pro']}" for s in suites]
+    return [family["suite"]] if "suite" in family else list(suites)
 
 
 def base_key(key: str) -> str:
@@ -73,17 +82,18 @@ def base_key(key: str) -> str:
     return f"{base_suite(suite)}/{rest}"
 
 
-def paired_block(perturbed: Mapping[str, int], unperturbed: Mapping[str, int], where: str) -> dict[str, Any]:
+def paired_block(perturbed: Mapping[str, int], unperturbed: Mapping[str, int], where: str,
+                 base: Callable[[str], str] = base_key) -> dict[str, Any]:
     """The unperturbed outcomes of the perturbed episodes (by base key) and perturbed − unperturbed
     in points with Newcombe's paired interval. An episode with no unperturbed partner is an error
     naming it: the drop would silently cover fewer episodes than the cell."""
     from lada.stats import paired_difference, wilson_interval
 
-    pert = {base_key(k): int(v) for k, v in perturbed.items()}
+    pert = {base(k): int(v) for k, v in perturbed.items()}
     missing = sorted(set(pert) - set(unperturbed))
     if missing:
         raise ValueError(f"{where}: no unperturbed episode for {missing[:5]}{' ...' if len(missing) > 5 else ''} "
-                         f"(eval_libero must run every task and init state that robustness.trials selects)")
+                         f"(the unperturbed evaluation must run every task and init state the perturbed one does)")
     ref = {k: int(unperturbed[k]) for k in pert}
     n, k = len(ref), sum(ref.values())
     lo, hi = wilson_interval(k, n)
@@ -107,6 +117,39 @@ def _expert_block(suites: list[str], task_ids: Mapping[str, list[int]], inits: l
             "outcomes": dict(sorted(outcomes.items()))}
 
 
+def measure_families(families: Mapping[str, Mapping[str, str]], suites: list[str], task_ids: Mapping[str, list[int]],
+                     section: Mapping[str, Any], ckpt: Any, out: Path, run: Any, trials: int | None, workers: int,
+                     params: dict[str, Any], reference: Mapping[str, int], ref_name: str,
+                     base: Callable[[str], str]) -> dict[str, Any]:
+    """Each family in turn: the checkpoint on its suites (``out/<family>/episodes.parquet``), its
+    pairing with ``reference`` (``base`` maps a perturbed episode key to its unperturbed one) and
+    the experts on the same perturbed episodes -> {family: block}."""
+    from lada.sim.base import get_suite
+    from pipeline.stages.evaluate import run_evaluations
+
+    inits = list(range(int(trials))) if trials else None
+    blocks: dict[str, Any] = {}
+    for name, fam in families.items():
+        chosen = family_suites(fam, suites)
+        tasks = [t for s, b in zip(chosen, suites) for t in get_suite(s) if t.task_id in task_ids[b]]
+        fam_section = dict(section)
+        if "perturb" in fam:
+            fam_section["protocol"] = {**dict(section.get("protocol") or {}), "perturb": [fam["perturb"]]}
+        summary = run_evaluations({name: (ckpt, tasks, out / name)}, fam_section, run, trials, workers, params)[name]
+        # visual families leave the physics alone (tests/test_perturb.py), so their experts run the base scenes
+        expert_suites = suites if "perturb" in fam else chosen
+        expert = _expert_block(expert_suites, task_ids, inits or list(range(min(t.num_inits for t in tasks))),
+                               workers, suites)
+        blocks[name] = {"spec": dict(fam), "suites": chosen, "overall": summary["overall"],
+                        "per_suite": summary["per_suite"], "episodes": summary["episodes"],
+                        **paired_block(summary["episodes"], reference, f"{name} ({ref_name})", base),
+                        "expert": expert}
+        typer.echo(f"{name}: {summary['overall']['successes']}/{summary['overall']['episodes']} "
+                   f"(unperturbed {blocks[name]['unperturbed']['successes']}), expert "
+                   f"{expert['successes']}/{expert['episodes']}")
+    return blocks
+
+
 def eval_robustness(
     variant: str = typer.Option(..., help="variant whose LIBERO fine-tune (Table 1's) is perturbed"),
     checkpoint: Optional[Path] = typer.Option(None, help="default models/finetune/<variant>-libero/model.pt"),
@@ -118,7 +161,7 @@ def eval_robustness(
     """Success under each perturbation family, its paired drop, and the experts' success beside it."""
     from pipeline import tracking
     from pipeline.params import load_params
-    from pipeline.stages.evaluate import check_request, provenance, run_evaluations
+    from pipeline.stages.evaluate import check_request, provenance
 
     params = load_params()
     r = dict(params.get("robustness") or {})
@@ -148,31 +191,54 @@ def eval_robustness(
     for fam in families.values():
         pro_ids = {f"{s}_{fam['pro']}": task_ids[s] for s in suites} if "pro" in fam else task_ids
         check_request("libero", variant, family_suites(fam, suites), pro_ids, trials, workers, params, None)
-    inits = list(range(int(trials))) if trials else None
     with tracking.stage_run("eval_robustness", variant, params, keys=["profile", "robustness"]) as run:
-        blocks: dict[str, Any] = {}
-        for name, fam in families.items():
-            chosen = family_suites(fam, suites)
-            tasks = [t for s, b in zip(chosen, suites) for t in get_suite(s) if t.task_id in task_ids[b]]
-            fam_section = dict(section)
-            if "perturb" in fam:
-                fam_section["protocol"] = {**dict(section.get("protocol") or {}), "perturb": [fam["perturb"]]}
-            summary = run_evaluations({name: (ckpt, tasks, out / variant / name)}, fam_section, run, trials,
-                                      workers, params)[name]
-            expert_suites = chosen if "pro" in fam else suites
-            expert = _expert_block(expert_suites, task_ids, inits or list(range(min(t.num_inits for t in tasks))),
-                                   workers, suites)
-            blocks[name] = {"spec": fam, "suites": chosen, "overall": summary["overall"],
-                            "per_suite": summary["per_suite"], "episodes": summary["episodes"],
-                            **paired_block(summary["episodes"], reference, f"{name} ({ref_path})"),
-                            "expert": expert}
-            typer.echo(f"{name}: {summary['overall']['successes']}/{summary['overall']['episodes']} "
-                       f"(unperturbed {blocks[name]['unperturbed']['successes']}), expert "
-                       f"{expert['successes']}/{expert['episodes']}")
+        blocks = measure_families(families, suites, task_ids, section, ckpt, out / variant, run, trials, workers,
+                                  params, reference, str(ref_path), base_key)
         result = {"benchmark": "robustness", "variant": variant, "checkpoint": str(ckpt), **provenance(params),
                   "unperturbed_source": str(ref_path), "suites": suites, "tasks": task_ids,
                   "trials_per_task": trials, "family_order": list(blocks), "families": blocks}
         run.log_metrics_json(metrics or Path("reports/metrics") / f"eval_robustness@{variant}.json", result)
 
 
-COMMANDS = {"eval_robustness": eval_robustness}
+def eval_twin(
+    variant: str = typer.Option(..., help="variant whose twin fine-tune (models/finetune/<variant>-twin) is evaluated"),
+    checkpoint: Optional[Path] = typer.Option(None, help="default models/finetune/<variant>-twin/model.pt"),
+    out: Path = typer.Option(Path("data/eval/twin"), help="episode records folder (<out>/<variant>/<family>)"),
+    metrics: Optional[Path] = typer.Option(None, help="default reports/metrics/eval_twin@<variant>.json"),
+) -> None:
+    """The real-robot experiment's twin: the nominal scene, then each variation family of params
+    ``twin`` paired with the nominal episodes of the same init index, the experts beside them."""
+    from lada.sim.base import get_suite
+    from pipeline import tracking
+    from pipeline.params import load_params
+    from pipeline.stages.evaluate import check_request, provenance, run_evaluations
+
+    params = load_params()
+    t = dict(params.get("twin") or {})
+    suite, trials = t.get("suite"), t.get("trials")
+    try:
+        families = parse_families(t.get("families"), TWIN_FAMILY_KINDS, "twin.families")
+    except ValueError as e:
+        raise typer.BadParameter(str(e)) from None
+    # MimicGen's evaluation section (workers, envs), with the twin's protocol overrides on top
+    section = dict((params.get("eval") or {}).get("mimicgen") or {})
+    section["protocol"] = {**dict(section.get("protocol") or {}), **dict(t.get("protocol") or {})}
+    workers = int(section.get("workers") or 1)
+    for fam in [{"suite": suite}, *families.values()]:
+        s = family_suites(fam, [suite])
+        check_request("mimicgen", variant, s, {x: [0] for x in s}, trials, workers, params, None)
+    ckpt = checkpoint or Path("models/finetune") / f"{variant}-twin" / "model.pt"
+    with tracking.stage_run("eval_twin", variant, params, keys=["profile", "twin"]) as run:
+        nominal = run_evaluations({"nominal": (ckpt, get_suite(suite), out / variant / "nominal")}, section, run,
+                                  trials, workers, params)["nominal"]
+        typer.echo(f"nominal: {nominal['overall']['successes']}/{nominal['overall']['episodes']}")
+        to_nominal = lambda key: f"{suite}/{key.split('/', 1)[1]}"       # CubeInBox_pose/0/3 -> CubeInBox/0/3
+        blocks = measure_families(families, [suite], {suite: [0]}, section, ckpt, out / variant, run, trials, workers,
+                                  params, nominal["episodes"], "the nominal episodes", to_nominal)
+        result = {"benchmark": "twin", "variant": variant, "checkpoint": str(ckpt), **provenance(params),
+                  "suite": suite, "trials_per_task": trials, "nominal": nominal["overall"],
+                  "nominal_episodes": nominal["episodes"], "family_order": list(blocks), "families": blocks}
+        run.log_metrics_json(metrics or Path("reports/metrics") / f"eval_twin@{variant}.json", result)
+
+
+COMMANDS = {"eval_robustness": eval_robustness, "eval_twin": eval_twin}

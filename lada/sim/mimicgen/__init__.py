@@ -1,4 +1,5 @@
-"""The MimicGen task family on robosuite 1.4: Coffee, Stack, StackThree, Threading, ThreePieceAssembly.
+"""The MimicGen task family on robosuite 1.4: Coffee, Stack, StackThree, Threading, ThreePieceAssembly;
+and CubeInBox, the real-robot experiment's twin (:data:`lada.sim.base.TWIN_SUITES`).
 
 Importing this package registers the nine variants with :mod:`lada.sim.base` (each suite is one
 task with 50 saved init states) without importing robosuite; the env and expert factories import
@@ -10,9 +11,9 @@ from __future__ import annotations
 import functools
 from typing import Any
 
-from lada.sim.base import MIMICGEN_VARIANTS, TaskSpec, register_suite
+from lada.sim.base import MIMICGEN_VARIANTS, TWIN_SUITES, TaskSpec, register_suite
 from lada.sim.mimicgen.init_states import load_init_states, sample_init_states, write_init_states
-from lada.sim.mimicgen.variants import VARIANTS, VariantSpec, get_variant
+from lada.sim.mimicgen.variants import TWIN_VARIANTS, VARIANTS, VariantSpec, get_variant
 
 __all__ = ["VARIANTS", "VariantSpec", "get_variant", "tasks", "make_mimicgen_env", "make_mimicgen_expert",
            "write_init_states", "load_init_states", "sample_init_states", "expert_report"]
@@ -48,5 +49,7 @@ def expert_report(variants: list[str], inits: list[int] | range, max_steps: int 
 
 if sorted(VARIANTS) != sorted(MIMICGEN_VARIANTS):
     raise RuntimeError(f"variant tables disagree: {sorted(VARIANTS)} vs {sorted(MIMICGEN_VARIANTS)}")
-for _v in MIMICGEN_VARIANTS:
+if sorted(TWIN_VARIANTS) != sorted(TWIN_SUITES):
+    raise RuntimeError(f"twin tables disagree: {sorted(TWIN_VARIANTS)} vs {sorted(TWIN_SUITES)}")
+for _v in MIMICGEN_VARIANTS + TWIN_SUITES:
     register_suite(_v, functools.partial(tasks, _v), make_mimicgen_env, make_mimicgen_expert)

@@ -36,6 +36,11 @@ NEEDLE_GRASP_X = -0.015
 BASE_SEAT_Z = 0.02              # piece 1's bottom rests here
 PIECE1_HALF, PIECE1_H, PIECE1_SEAT_Z = 0.025, 0.03, 0.03
 PIECE2_HALF, PIECE2_H = 0.015, 0.03
+# --- the twin's open box (frame: floor centre on the table) ---
+BOX_INNER_HALF = 0.05           # a 10 cm square inside: a 4 cm cube fits at any yaw, fingers beside it
+BOX_WALL = 0.008
+BOX_FLOOR = 0.006               # floor thickness: its top is the cube's resting height
+BOX_H = 0.045                   # wall height above the floor
 
 FIXTURE_JOINTS = [
     dict(name="x", type="slide", axis="1 0 0", damping="1e5", armature="1"),
@@ -155,6 +160,15 @@ def piece2_xml() -> str:
     g = _box("body", (0, 0, PIECE2_H / 2), (PIECE2_HALF, PIECE2_HALF, PIECE2_H / 2), (0.9, 0.55, 0.1, 1),
              density="400", friction="1.2 0.005 0.0001")
     return _doc(g, "", PIECE2_H, PIECE2_HALF)
+
+
+def box_xml() -> str:
+    """The twin's open cardboard box: a floor and four walls around a ``BOX_INNER_HALF`` square."""
+    col = (0.62, 0.46, 0.3, 1)
+    outer = BOX_INNER_HALF + BOX_WALL
+    parts = [_box("floor", (0, 0, BOX_FLOOR / 2), (outer, outer, BOX_FLOOR / 2), col),
+             *_seat_walls("wall", BOX_INNER_HALF, BOX_WALL, BOX_FLOOR, BOX_H, col)]
+    return _doc("".join(parts), _site("floor", (0, 0, BOX_FLOOR)), BOX_FLOOR + BOX_H, outer)
 
 
 def xml_object(xml: str, name: str, fixed: bool) -> Any:

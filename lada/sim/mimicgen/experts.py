@@ -197,7 +197,23 @@ def threading_script(ex: ScriptedExpert, env: Any) -> Actions:
             yield ex.ctrl.act(env, PoseController.eef(env) + err, ex.yaw, ex.gripper, 0.02)
 
 
-SCRIPTS = {"Stack": stack_script, "StackThree": stack_three_script, "ThreePieceAssembly": tpa_script,
+def cube_in_box_script(ex: ScriptedExpert, env: Any) -> Actions:
+    """Pick the cube, carry it over the box's centre above the rim, lower it vertically to the floor."""
+    h = CUBE_HALF["cubeA"]
+    floor = lambda: env.body_pos("box") + [0, 0, assets.BOX_FLOOR]
+    bottom = lambda: env.body_pos("cubeA") - [0, 0, h]
+    rim = assets.BOX_FLOOR + assets.BOX_H
+    cur = lambda: PoseController.closing_yaw(env)
+    yield from ex.pick(env, "cubeA", lambda: env.body_pos("cubeA"),
+                       lambda: nearest_yaw(cur(), env.body_yaw("cubeA"), math.pi / 2),
+                       lift_z=env.body_pos("box")[2] + rim + 2 * h + 0.06)
+    # over the centre first: place() descends in a straight line, which from the lift height would
+    # drag the cube across a wall
+    yield from ex.move(env, lambda: floor() + [0, 0, rim + 0.03], tol=0.01, max_steps=80, carried=bottom)
+    yield from ex.place(env, bottom, floor, 0.004, above=rim - assets.BOX_FLOOR)
+
+
+SCRIPTS = {"Stack": stack_script, "CubeInBox": cube_in_box_script, "StackThree": stack_three_script, "ThreePieceAssembly": tpa_script,
            "Coffee": coffee_script, "Threading": threading_script}
 
 

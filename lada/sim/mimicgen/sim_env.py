@@ -17,7 +17,7 @@ import numpy as np
 
 from lada.sim.base import TaskSpec
 # The family modules register their env classes in FAMILY_ENVS when imported.
-from lada.sim.mimicgen import coffee, stack, stack_three, three_piece_assembly, threading_env  # noqa: F401
+from lada.sim.mimicgen import coffee, cube_box, stack, stack_three, three_piece_assembly, threading_env  # noqa: F401
 from lada.sim.mimicgen.base_env import FAMILY_ENVS, MimicGenEnv
 from lada.sim.mimicgen.init_states import load_init_states
 from lada.sim.mimicgen.variants import get_variant
@@ -40,6 +40,7 @@ class MimicGenSimEnv(RobosuiteSceneMixin):
         self.init_states = load_init_states(task.suite)
         self.num_inits = int(self.init_states["robot_qpos"].shape[0])
         self._renderer: Any = None
+        self._perturber: Any = None
         self.init_index: int | None = None
 
     @property
@@ -59,6 +60,7 @@ class MimicGenSimEnv(RobosuiteSceneMixin):
         self._env.set_pending_init(self.init_state(init_index))
         self._reset_raw()
         self.init_index = init_index
+        self._perturb_episode(init_index)
 
     def reset_random(self, seed: int) -> None:
         """Reset to a fresh scene drawn from ``seed`` (demonstrations: any number of distinct scenes).
@@ -72,6 +74,11 @@ class MimicGenSimEnv(RobosuiteSceneMixin):
         self._env.set_pending_init({k: v[0] for k, v in one.items()})
         self._reset_raw()
         self.init_index = None
+        self._perturb_episode(None)          # demonstration scenes are never perturbed
+
+    def _movable_bodies(self) -> list[str]:
+        """The objects that are not fixtures: the ones ``object_color`` tints."""
+        return [self._env.objects[p.name].root_body for p in self.spec.placements if not p.fixed]
 
     def step(self, action: np.ndarray) -> bool:
         a = np.asarray(action, dtype=np.float64).reshape(-1)

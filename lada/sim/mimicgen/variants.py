@@ -1,4 +1,5 @@
-"""The nine MimicGen task variants as data: object placement ranges (D0/D1), instructions, horizons.
+"""The nine MimicGen task variants as data: object placement ranges (D0/D1), instructions, horizons;
+and the real-world experiment's simulated twin (:data:`TWIN_VARIANTS`, ``docs/robustness.md``).
 
 Positions are offsets on the table top in metres (the table top centre is the origin), yaw in
 radians, following the published MimicGen specifications (see issue 4). Nothing here imports a
@@ -66,13 +67,14 @@ class VariantSpec:
                             image_size=84, camera=self.camera)
 
 
-FAMILIES = ("Coffee", "Stack", "StackThree", "Threading", "ThreePieceAssembly")
+FAMILIES = ("Coffee", "Stack", "StackThree", "Threading", "ThreePieceAssembly", "CubeInBox")
 INSTRUCTIONS = {
     "Coffee": "make coffee",
     "Stack": "stack the red block on top of the green block",
     "StackThree": "stack the blocks in the order of blue, red, and green from top to bottom",
     "Threading": "insert the needle into the needle hole",
     "ThreePieceAssembly": "stack the three pieces",
+    "CubeInBox": "put the red cube in the box",
 }
 FULL_YAW = (0.0, 2 * PI)
 
@@ -123,7 +125,29 @@ VARIANTS: dict[str, VariantSpec] = {v.name: v for v in (
 )}
 
 
+def _cube_in_box(name: str, cube_x: tuple[float, float], cube_y: tuple[float, float],
+                 box_x: tuple[float, float], box_y: tuple[float, float], box_yaw: tuple[float, float]) -> VariantSpec:
+    return VariantSpec(name, "CubeInBox", INSTRUCTIONS["CubeInBox"], 300, "agentview", (
+        Placement("cubeA", cube_x, cube_y, FULL_YAW, 0.02, 0.03),
+        Placement("box", box_x, box_y, box_yaw, 0.0, 0.085, fixed=True),
+    ))
+
+
+# The paper's real-robot task (§4.4: grasp a cube, place it in a box, one static third-person
+# camera) as a twin on the MimicGen table. The nominal scene varies the cube a little and keeps the
+# box where it stands; the two variation families of the paper that move things are their own
+# init-state distributions ("object pose": the cube anywhere on the near half, "box placement": the
+# box moved and turned), and lighting and object colour are the visual families of lada.sim.perturb.
+TWIN_VARIANTS: dict[str, VariantSpec] = {v.name: v for v in (
+    _cube_in_box("CubeInBox", (-0.08, 0.0), (-0.16, -0.08), (0.02, 0.02), (0.12, 0.12), (0.0, 0.0)),
+    _cube_in_box("CubeInBox_pose", (-0.16, 0.12), (-0.24, 0.0), (0.02, 0.02), (0.12, 0.12), (0.0, 0.0)),
+    _cube_in_box("CubeInBox_box", (-0.08, 0.0), (-0.16, -0.08), (-0.12, 0.12), (0.06, 0.2), (-PI / 4, PI / 4)),
+)}
+
+
 def get_variant(name: str) -> VariantSpec:
-    if name not in VARIANTS:
-        raise KeyError(f"unknown MimicGen variant {name!r}; known: {sorted(VARIANTS)}")
-    return VARIANTS[name]
+    """A MimicGen variant or a twin variant by suite name."""
+    spec = VARIANTS.get(name) or TWIN_VARIANTS.get(name)
+    if spec is None:
+        raise KeyError(f"unknown MimicGen variant {name!r}; known: {sorted(VARIANTS) + sorted(TWIN_VARIANTS)}")
+    return spec
