@@ -383,6 +383,42 @@ stages:
         - reports/metrics/eval_robustness@${item}.json:
             cache: false
 
+  eval_twin:                               # Table R2: the real-robot twin (docs/robustness.md)
+    foreach: ${twin_variants}
+    do:
+      cmd: lada eval_twin --variant ${item} --out data/eval/twin
+      deps:
+        - models/finetune/${item}-twin
+        - lada/sim
+        - lada/policy.py
+        - lada/hashing.py
+        - lada/stats.py
+        - lada/model.py
+        - lada/train
+        - lada/variants.py
+        - lada/baselines/clip_rt.py
+        - lada/losses.py
+        - lada/soft_labels.py
+        - lada/primitives.py
+        - lada/actions.py
+        - lada/data/frames.py
+        - lada/data/schema.py
+        - lada/data/rlds.py                # the experts' block: lada.sim.demos.report
+        - lada/data/rlds_features.py
+        - lada/data/tfrecord_io.py
+        - pipeline/stages/robustness.py
+        - pipeline/stages/evaluate.py
+      params:
+        - profile
+        - render
+        - twin
+        - eval.mimicgen
+      outs:
+        - data/eval/twin/${item}
+      metrics:
+        - reports/metrics/eval_twin@${item}.json:
+            cache: false
+
   embeddings:                              # the t-SNE figure
     cmd: lada embeddings --checkpoint models/pretrain/lada/model.pt   # frames: params embeddings.datasets
     deps:

@@ -57,6 +57,7 @@ demos:                           # `lada demos` per corpus: scripted experts, re
     Threading_D0: {tasks: "0", per_task: 4}
     ThreePieceAssembly_D0: {tasks: "0", per_task: 2}
     ThreePieceAssembly_D1: {tasks: "0", per_task: 2}
+    CubeInBox: {tasks: "0", per_task: 40}          # the real-robot twin (eval_twin; paper: 100 human demos)
 
 datasets:                        # `lada ingest` per dataset: a TFDS/RLDS version dir + its registry entry
   libero_spatial: {source: data/demos/libero_spatial/libero_spatial/1.0.0, entry: libero_sim}
@@ -73,6 +74,7 @@ datasets:                        # `lada ingest` per dataset: a TFDS/RLDS versio
   Threading_D0: {source: data/demos/Threading_D0/Threading_D0/1.0.0, entry: mimicgen_sim}
   ThreePieceAssembly_D0: {source: data/demos/ThreePieceAssembly_D0/ThreePieceAssembly_D0/1.0.0, entry: mimicgen_sim}
   ThreePieceAssembly_D1: {source: data/demos/ThreePieceAssembly_D1/ThreePieceAssembly_D1/1.0.0, entry: mimicgen_sim}
+  CubeInBox: {source: data/demos/CubeInBox/CubeInBox/1.0.0, entry: mimicgen_sim}
 
 ingest:                          # `lada ingest` (lada.data.ingest.IngestConfig)
   image_size: null               # null keeps the source frames' size and bytes
@@ -185,6 +187,10 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
         "put the wine bottle on top of the cabinet": 1.0
     # multi-task study: single-task fine-tunes (the multi-task model is `mimicgen` above)
     single_Stack: {chunk: 4, steps: 300, heldout_fraction: 0.1, sources: {Stack_D0: data/labelled/Stack_D0}}
+    twin:                        # the real-robot twin (params twin), from LaDA's pretraining as the paper's robot
+      chunk: 4
+      steps: 1500
+      sources: {CubeInBox: data/labelled/CubeInBox}
     single_StackThree: {chunk: 4, steps: 100, heldout_fraction: 0.25, sources: {StackThree_D0: data/labelled/StackThree_D0}}
     single_Threading: {chunk: 4, steps: 100, heldout_fraction: 0.25, sources: {Threading_D0: data/labelled/Threading_D0}}
 
@@ -219,6 +225,16 @@ robustness:                      # eval_robustness@<variant> (docs/robustness.md
     swap: {pro: swap}            # object positions swapped (the paper's real-robot "object pose, box placement")
     light: {perturb: "light:0.5"}   # every light scaled by a factor in [0.5, 1.5] (its "lighting")
 
+twin:                            # eval_twin@<variant> (docs/robustness.md): the paper's real-robot task
+  suite: CubeInBox               # (§4.4: cube into a box, one static camera) simulated; Table R2
+  trials: 20                     # init states 0-19: 20 episodes a cell, each family paired by init index
+  protocol: {max_steps: 300}     # its demonstrations' horizon (the expert needs 100-151 steps); MimicGen's 500
+  families:                      # the paper's four variations, with MimicGen's protocol otherwise
+    object_pose: {suite: CubeInBox_pose}      # the cube anywhere on the table's near half
+    box_placement: {suite: CubeInBox_box}     # the box moved by up to 12 cm and turned by up to 45 deg
+    lighting: {perturb: "light:0.5"}          # every light scaled by a factor in [0.5, 1.5]
+    object_color: {perturb: "object_color:0.8"}   # the cube's colour blended 80 % towards a random one
+
 embeddings:                      # the t-SNE figure: held-out frames of these pretraining datasets
   datasets: [libero_90, Stack_D0, StackThree_D0, Threading_D0, Coffee_D0]
 
@@ -237,4 +253,6 @@ finetune_runs:                   # finetune@<variant>-<benchmark>: every variant
   lada-mimicgen: {variant: lada, benchmark: mimicgen}
   no_scl-mimicgen: {variant: no_scl, benchmark: mimicgen}
   clip_rt-mimicgen: {variant: clip_rt, benchmark: mimicgen}
+  lada-twin: {variant: lada, benchmark: twin}               # twin_variants on the real-robot twin
 study_variants: [lada, clip_rt]  # compared in the generalization and multi-task studies
+twin_variants: [lada]            # eval_twin@<v>: the paper's real-robot experiment runs LaDA alone

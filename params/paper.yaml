@@ -29,6 +29,7 @@ demos:                           # scripted-expert demonstrations: MimicGen only
     Threading_D0: {per_task: 1000}
     ThreePieceAssembly_D0: {per_task: 1000}
     ThreePieceAssembly_D1: {per_task: 1000}
+    CubeInBox: {per_task: 100}   # the paper's real robot: 100 human demonstrations
 datasets:                        # LIBERO from OpenVLA's no-noops RLDS; pretraining from four OXE datasets,
   ~libero_spatial:               # those whose action conventions lada/data/oxe_registry.yaml converts
   ~libero_object:                # without guessing (it says why the others are left out)
@@ -101,6 +102,7 @@ finetune:
         +libero_goal_no_noops: data/labelled/libero_goal_no_noops
         +libero_10_no_noops: data/labelled/libero_10_no_noops
     mimicgen: {~steps: }
+    twin: {~steps: }
     goal_r0:
       ~steps:
       sources: {~libero_goal: , +libero_goal_no_noops: data/labelled/libero_goal_no_noops}
@@ -140,6 +142,7 @@ robustness:                      # every LIBERO-PRO perturbation and two visual 
     +lan: {pro: lan}
     +task: {pro: task}
     +camera: {perturb: "camera:0.05"}
+twin: {trials: 50}               # 50 init states a family, as every other evaluation here
 embeddings:
   datasets: [fractal20220817_data, bridge_orig, taco_play, furniture_bench]   # the OXE pretraining corpus
 mimicgen_variants: [lada, no_scl, no_aw, clip_rt]   # Table 2: every variant on MimicGen

@@ -9,6 +9,7 @@ demos:
   corpora:                       # two corpora feed every stage: one LIBERO suite, one MimicGen variant
     libero_goal: {per_task: 2}   # task 1 (Table 1's) and 2, 5 (the generalization study's instructions)
     Stack_D0: {per_task: 2}      # Table 2 and the multi-task study
+    CubeInBox: {per_task: 2}     # the real-robot twin (Table R2)
     ~libero_spatial:
     ~libero_object:
     ~libero_10:
@@ -53,6 +54,7 @@ finetune:
     libero:                      # LIBERO-Goal's task 1 only (its held-out instructions at ratio 0)
       steps: 20
       sources: {~libero_spatial: , ~libero_object: , ~libero_10: }
+    twin: {steps: 20}
     mimicgen:
       steps: 20
       sources: {~Coffee_D0: , ~Coffee_D1: , ~Stack_D1: , ~StackThree_D0: , ~StackThree_D1: , ~Threading_D0: ,
@@ -78,6 +80,7 @@ eval:
     +protocol: {max_steps: 24}
 generalization: {trials: 1}
 robustness: {trials: 1}          # one episode a family (eval.libero's one)
+twin: {trials: 1, protocol: {max_steps: 24}}   # one 24-step episode a family
 embeddings:
   datasets: [libero_goal, Stack_D0]
 multitask:

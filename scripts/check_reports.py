@@ -116,6 +116,13 @@ def check(root: Path) -> list[str]:
     robust = ("robustness",) if any(n.startswith("eval_robustness@") for n in stages) else ()
     for t in TABLES + robust:
         _check_table(root / "reports" / "tables" / f"{t}.md", str(params.get("profile")), problems)
+    if any(n.startswith("eval_twin@") for n in stages):          # Table R2 under Table R, same file
+        text = (root / "reports" / "tables" / "robustness.md")
+        text = text.read_text() if text.is_file() else ""
+        twin = text[text.find("### Table R2"):] if "### Table R2" in text else ""
+        if not any(f"measured · {params.get('profile')} ·" in line for line in twin.splitlines() if "(ours)" in line):
+            problems.append(f"{root / 'reports/tables/robustness.md'}: no Table R2 row measured under the profile "
+                            f"{params.get('profile')!r} (the DAG has eval_twin stages)")
     for fig in sorted((root / "reports" / "figures").glob("*.png")):
         if fig.read_bytes()[:8] != PNG or fig.stat().st_size < 1024:
             problems.append(f"{fig}: not a PNG of at least 1 KiB")

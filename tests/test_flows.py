@@ -248,7 +248,7 @@ def test_every_profile_fine_tunes_exactly_the_pairs_it_evaluates(overlay):
     """finetune@<v>-<b> (a foreach over params finetune_runs: a matrix of variants x benchmarks would
     add pairs no evaluation reads, e.g. no_aw on MimicGen) exists exactly for the pairs the eval
     stages read: every variant on LIBERO (eval_libero over `variants`), `mimicgen_variants` on
-    MimicGen. And the ablations flow's default plan under the profile is stages of dvc.yaml as DVC
+    MimicGen, `twin_variants` on the real-robot twin (eval_twin). And the ablations flow's default plan under the profile is stages of dvc.yaml as DVC
     resolves it with the profile's params."""
     from pipeline.flows import stage_names
     from pipeline.params import load_params
@@ -256,10 +256,12 @@ def test_every_profile_fine_tunes_exactly_the_pairs_it_evaluates(overlay):
     root = Path(__file__).resolve().parents[1]
     p = load_params(root / "params.yaml", overlay=root / overlay if overlay else None)
     stages = load_stages(root / "dvc.yaml", p)
-    want = {f"finetune@{v}-libero" for v in p["variants"]} | {f"finetune@{v}-mimicgen" for v in p["mimicgen_variants"]}
+    want = ({f"finetune@{v}-libero" for v in p["variants"]} | {f"finetune@{v}-mimicgen" for v in p["mimicgen_variants"]}
+            | {f"finetune@{v}-twin" for v in p["twin_variants"]})
     assert {n for n in stages if n.startswith("finetune@")} == want
     assert all(k == f"{r['variant']}-{r['benchmark']}" for k, r in p["finetune_runs"].items())
     assert set(p["mimicgen_variants"]) <= set(p["variants"]) and set(p["study_variants"]) <= set(p["mimicgen_variants"])
+    assert {f"eval_twin@{v}" for v in p["twin_variants"]} == {n for n in stages if n.startswith("eval_twin@")}
     names = stage_names(p["variants"], p["benchmarks"], p)
     assert [n for n in names if n not in stages] == []
 
@@ -293,6 +295,8 @@ STAGE_CODE = {
     "mimicgen_multitask": ["lada/sim/rollout.py", "lada/policy.py", "pipeline/stages/studies.py", "pipeline/stages/evaluate.py"],
     "eval_robustness": ["lada/sim/rollout.py", "lada/sim/demos.py", "lada/policy.py", "pipeline/stages/robustness.py",
                         "pipeline/stages/evaluate.py"],
+    "eval_twin": ["lada/sim/rollout.py", "lada/sim/demos.py", "lada/policy.py", "pipeline/stages/robustness.py",
+                  "pipeline/stages/evaluate.py"],
     "embeddings": ["lada/embeddings.py", "pipeline/stages/embeddings.py"],
     "tables": ["lada/report.py", "lada/report_robustness.py", "pipeline/stages/report.py"],
 }

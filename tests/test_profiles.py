@@ -150,8 +150,10 @@ def test_the_paper_profile_is_the_paper_scale():
     oxe = {"fractal20220817_data", "bridge_orig", "taco_play", "furniture_bench"}
     assert set(p["pretrain"]["sources"]) == oxe == set(p["pretrain"]["source_weights"]) == set(p["embeddings"]["datasets"])
     assert not any(k.startswith("libero") and not k.endswith("_no_noops") for k in p["datasets"])
-    assert set(p["demos"]["corpora"]) == set(p["finetune"]["benchmarks"]["mimicgen"]["sources"])
-    assert len(p["demos"]["corpora"]) == 9 and {c["per_task"] for c in p["demos"]["corpora"].values()} == {1000}
+    assert set(p["demos"]["corpora"]) == set(p["finetune"]["benchmarks"]["mimicgen"]["sources"]) | {"CubeInBox"}
+    assert p["demos"]["corpora"]["CubeInBox"]["per_task"] == 100 and p["twin"]["trials"] == 50   # §4.4's 100 demos
+    mimicgen = {k: c for k, c in p["demos"]["corpora"].items() if k != "CubeInBox"}
+    assert len(mimicgen) == 9 and {c["per_task"] for c in mimicgen.values()} == {1000}
     assert "soft_weights" not in p["pretrain"] and "threads" not in p["pretrain"] and "threads" not in p["finetune"]
     assert (p["pretrain"]["steps"], p["pretrain"]["batch_size"], p["finetune"]["steps"]) == (100000, 1024, 30000)
     for name, b in p["finetune"]["benchmarks"].items():
