@@ -16,12 +16,13 @@ from __future__ import annotations
 import os
 from pathlib import Path
 from dataclasses import dataclass
-from typing import Any, Mapping, Sequence
+from typing import Any, Mapping, Sequence, Union
 
-from lada.report import DASH, _atomic_write, _by_variant, _md, _md_cell, _source, _tex_cell, _tex_escape, rate_from_block
+from lada.report import DASH, Rate, _atomic_write, _by_variant, _md, _md_cell, _source, _tex_cell, _tex_escape, rate_from_block
 from lada.variants import get_variant
 
 EXPERT = "Scripted expert"
+Cell = Union[Rate, None, str]      # a rate (None: absent) or text: a paired drop, "" or DASH
 
 
 @dataclass(frozen=True)
@@ -69,9 +70,10 @@ def _order(m: Mapping[str, Any]) -> list[str]:
 
 
 def robustness_rows(metrics: Sequence[Mapping[str, Any]], variants: Sequence[str], kind: TableKind = ROBUSTNESS
-                    ) -> tuple[list[str], dict[str, Mapping[str, str]], list[tuple[str, str, list[str]]]]:
+                    ) -> tuple[list[str], dict[str, Mapping[str, str]], list[tuple[str, str, list[Cell]]]]:
     """(families in order, their specs, rows as (label, source, cells)): per variant a rate and a
-    drop cell per family, then the experts' row. Families are those of the first summary; a summary
+    drop cell per family, then the experts' row. A cell is a :class:`Rate` or text, which each
+    renderer formats (:func:`_md`, :func:`_tex`). Families are those of the first summary; a summary
     with other families is an error naming its file (two runs of different params). With
     ``kind.nominal`` each row starts with the nominal episodes' rate (the experts' with theirs)."""
     found = _by_variant(metrics, kind.benchmark)
@@ -81,22 +83,22 @@ def robustness_rows(metrics: Sequence[Mapping[str, Any]], variants: Sequence[str
     first = found[present[0]]
     families = _order(first)
     specs = {f: first["families"][f]["spec"] for f in families}
-    rows: list[tuple[str, str, list[str]]] = []
+    rows: list[tuple[str, str, list[Cell]]] = []
     for v in present:
         m = found[v]
         if _order(m) != families or any(m["families"][f]["spec"] != specs[f] for f in families):
             raise ValueError(f"{m.get('_file')}: perturbation families {list(m['families'])} differ from "
                              f"{first.get('_file')}'s {families}")
-        cells: list[str] = [_md_cell(rate_from_block(m["nominal"], f"{m.get('_file')}: nominal"))] if kind.nominal else []
+        cells: list[Cell] = [rate_from_block(m["nominal"], f"{m.get('_file')}: nominal")] if kind.nominal else []
         for f in families:
             b = m["families"][f]
-            cells += [_md_cell(rate_from_block(b["overall"], f"{m.get('_file')}: {f}")), _drop_text(b)]
+            cells += [rate_from_block(b["overall"], f"{m.get('_file')}: {f}"), _drop_text(b)]
         rows.append((get_variant(v).label, _source(m), cells))
     expert = [c for f in families
-              for c in (_md_cell(rate_from_block(first["families"][f]["expert"], f"expert {f}")), "")]
+              for c in (rate_from_block(first["families"][f]["expert"], f"expert {f}"), "")]
     if kind.nominal:                # the experts on the nominal scene: the visual families' expert block
         vis = [f for f in families if "perturb" in specs[f]]
-        expert = [_md_cell(rate_from_block(first["families"][vis[0]]["expert"])) if vis else DASH] + expert
+        expert = [rate_from_block(first["families"][vis[0]]["expert"]) if vis else DASH] + expert
     rows.append((EXPERT, "measured · the same perturbed episodes", expert))
     return families, specs, rows
 
@@ -128,34 +130,23 @@ def render_markdown(metrics: Sequence[Mapping[str, Any]], variants: Sequence[str
     lines += ["| " + " | ".join(head) + " |", "|:--|:--|" + "|".join(["--:"] * ncells) + "|"]
     for label, source, cells in rows:
         name = f"**{_md(label)}**" + ("" if label == EXPERT else " (ours)")
-        lines.append("| " + " | ".join([name, _md(source), *cells]) + " |")
+        lines.append("| " + " | ".join([name, _md(source), *(c if isinstance(c, str) else _md_cell(c) for c in cells)]) + " |")
     return "\n".join(lines + [""] + [f"- {n}" for n in _notes(families, specs, metrics, kind)]) + "\n"
 
 
 def render_latex(metrics: Sequence[Mapping[str, Any]], variants: Sequence[str], kind: TableKind = ROBUSTNESS) -> str:
     families, specs, rows = robustness_rows(metrics, variants, kind)
-    found = _by_variant(metrics, kind.benchmark)
     nom = ["nominal"] if kind.nominal else []
     ncols = 2 + len(nom) + 2 * len(families)
     out = ["\\begin{table}[t]", "\\centering", f"\\caption{{{_tex_escape(kind.title)}}}", f"\\label{{{kind.label}}}",
            "\\small", "\\setlength{\\tabcolsep}{3pt}", f"\\begin{{tabular}}{{ll{'c' * (ncols - 2)}}}", "\\toprule",
            " & ".join(f"\\textbf{{{_tex_escape(h)}}}" for h in
                       ["Model", "Source"] + nom + [h for f in families for h in (f, f"Δ {f}")]) + " \\\\", "\\midrule"]
-    present = [v for v in variants if v in found]
-    for i, (label, source, _cells) in enumerate(rows):
-        if i < len(present):
-            m = found[present[i]]
-            cells = ([_tex_cell(rate_from_block(m["nominal"]))] if kind.nominal else []) + [
-                c for f in families for c in (_tex_cell(rate_from_block(m["families"][f]["overall"])),
-                                              f"{{\\scriptsize {_tex_escape(_drop_text(m['families'][f]))}}}")]
-        else:
-            first = found[present[0]]
-            vis = [f for f in families if "perturb" in specs[f]]
-            cells = ([_tex_cell(rate_from_block(first["families"][vis[0]]["expert"])) if vis else DASH]
-                     if kind.nominal else []) + [
-                c for f in families for c in (_tex_cell(rate_from_block(first["families"][f]["expert"])), "")]
+    for label, source, cells in rows:
+        tex = [c if c in ("", DASH) else f"{{\\scriptsize {_tex_escape(c)}}}" if isinstance(c, str) else _tex_cell(c)
+               for c in cells]
         out.append(" & ".join([f"\\textbf{{{_tex_escape(label)}}}" + ("" if label == EXPERT else " (ours)"),
-                               f"{{\\scriptsize {_tex_escape(source)}}}", *cells]) + " \\\\")
+                               f"{{\\scriptsize {_tex_escape(source)}}}", *tex]) + " \\\\")
     notes = (" ".join(_tex_escape(n.replace("`", "")) for n in _notes(families, specs, metrics, kind)) if rows else
              f"not measured: no {_tex_escape(kind.stage)} summary.")
     out += ["\\bottomrule", "\\end{tabular}", f"\\par\\smallskip\\parbox{{0.95\\linewidth}}{{\\footnotesize {notes}}}",
