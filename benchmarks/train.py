@@ -5,6 +5,7 @@ core, what training ran with before the knob; 1; 2 ...), in one run.
 
     .venv/bin/python benchmarks/train.py [--steps 8] [--threads 0,1,2] [--variants lada,no_scl,no_aw,clip_rt]
     .venv/bin/python benchmarks/train.py --side-by-side [--steps 30] [--rounds 2]
+    .venv/bin/python benchmarks/train.py --step-options [--steps 30] [--rounds 2]
 
 Prints the best and the median samples/s over the steps after the first (the best is the least
 disturbed by other processes on a shared machine, as timeit's minimum), the ratio of each setting's
@@ -18,6 +19,14 @@ machine's training throughput with one process per core at one thread each, runn
 pinned to its core, against one process with one thread per core (the old default), in alternating
 rounds of the same steps. The samples/s of each are the sums over processes of their median step
 rates; the last line is ``side by side: N x 1 thread X samples/s vs 1 x N threads Y samples/s (R.RRx)``.
+
+``--step-options`` measures the CPU options issue 21 names against the eager fp32 step, each in its
+own one-thread process, in alternating rounds: ``channels_last`` (the image tower and its input in
+NHWC), ``compile`` (``torch.compile`` of the image tower, used where gradients are on, timed after
+its compilation) and ``bf16`` (CPU autocast to bfloat16 around the forward). The options are
+applied here, from outside the library: none of them is a training option, because none measured
+a gain worth its cost (docs/measurements.md). For pretraining (lada) and fine-tuning it prints each
+option's median samples/s, its ratio to eager and its largest per-step loss difference from eager.
 """
 
 from __future__ import annotations
@@ -46,6 +55,80 @@ def _one_finetune(threads: int, steps: int, batch: int) -> float:
                  log_fn=lambda m, s: speeds.append(m["samples_per_s"]) if "samples_per_s" in m and s > 1 else None,
                  train_data=FinetuneItems(4 * batch, size=128, chunk=8), heldout_data=FinetuneItems(batch, size=128, chunk=8))
     return float(torch.tensor(speeds).median())
+
+
+STEP_OPTIONS = ("eager", "channels_last", "compile", "bf16")
+
+
+def _apply_option(option: str) -> None:
+    """Patch the library for one ``--step-options`` candidate (this worker process only)."""
+    import lada.model as M
+    import lada.train.loop as L
+    if option == "bf16":
+        L.nullcontext = lambda: torch.autocast("cpu", dtype=torch.bfloat16)   # the engine's non-CUDA context
+    elif option in ("channels_last", "compile"):
+        def encode_image(self, pixels):
+            if option == "channels_last":
+                self.clip.visual.to(memory_format=torch.channels_last)
+                return self.clip.encode_image(pixels.contiguous(memory_format=torch.channels_last))
+            if not torch.is_grad_enabled():
+                return self.clip.encode_image(pixels)
+            fast = self.__dict__.get("_compiled_visual")      # not a registered submodule: no state_dict keys
+            if fast is None:
+                fast = self.__dict__["_compiled_visual"] = torch.compile(self.clip.visual, dynamic=False)
+            return fast(pixels)
+        M.LadaModel.encode_image = encode_image
+    elif option != "eager":
+        raise SystemExit(f"unknown step option {option!r}; choose from {', '.join(STEP_OPTIONS)}")
+
+
+def _option_worker(option: str, kind: str, steps: int, batch: int) -> dict:
+    """One run of ``kind`` (pretrain | finetune) at one thread with ``option``: median samples/s over
+    the steps after the first two (compilation happens in the first) and the per-step losses."""
+    from train_fixtures import FinetuneItems, PretrainItems
+    from lada.train import FinetuneConfig, PretrainConfig, finetune, pretrain
+    _apply_option(option)
+    speeds: list[float] = []
+    curve: list[float] = []
+
+    def log(m, s):
+        if "samples_per_s" in m:
+            curve.append(m["loss"])
+            if s > 2:
+                speeds.append(m["samples_per_s"])
+    common = dict(threads=1, batch_size=batch, steps=steps, eval_every=10**6, eval_batches=1, checkpoint_every=10**6)
+    with tempfile.TemporaryDirectory() as d:
+        if kind == "pretrain":
+            pretrain(PretrainConfig(variant="lada", **common), d, log_fn=log,
+                     train_data=PretrainItems(4 * batch, size=128), heldout_data=PretrainItems(batch, size=128, seed=1))
+        else:
+            finetune(FinetuneConfig(model={"chunk": 8}, augment={"enabled": False}, **common), d, log_fn=log,
+                     train_data=FinetuneItems(4 * batch, size=128, chunk=8), heldout_data=FinetuneItems(batch, size=128, chunk=8))
+    return {"samples_per_s": float(torch.tensor(speeds).median()), "losses": curve}
+
+
+def step_options(steps: int, batch: int, rounds: int) -> None:
+    core = sorted(os.sched_getaffinity(0))[:1]
+    for kind in ("pretrain", "finetune"):
+        rates: dict[str, list[float]] = {o: [] for o in STEP_OPTIONS}
+        curves: dict[str, list[float]] = {}
+        for _ in range(rounds):
+            for option in STEP_OPTIONS:
+                out = subprocess.run([sys.executable, __file__, "--option-worker", option, "--kind", kind,
+                                      "--steps", str(steps), "--batch", str(batch)], capture_output=True, text=True,
+                                     preexec_fn=lambda: os.sched_setaffinity(0, core))
+                if out.returncode:
+                    raise SystemExit(f"{kind} {option} failed:\n{out.stderr[-2000:]}")
+                res = json.loads(out.stdout.strip().splitlines()[-1])
+                rates[option].append(res["samples_per_s"])
+                curves[option] = res["losses"]
+        base = float(torch.tensor(rates["eager"]).median())
+        for option in STEP_OPTIONS:
+            med = float(torch.tensor(rates[option]).median())
+            dl = max(abs(x - y) for x, y in zip(curves[option], curves["eager"]))
+            print(f"{kind:8s} {option:13s} median {med:6.1f} samples/s ({', '.join(f'{x:.1f}' for x in rates[option])})  "
+                  f"vs eager {med / base:4.2f}x  max |loss - loss(eager)| {dl:.2e}", flush=True)
+    print(f"batch {batch}, {steps} steps, 1 thread, {rounds} rounds; load_avg_1min {os.getloadavg()[0]:.2f}")
 
 
 def side_by_side(steps: int, batch: int, rounds: int) -> None:
@@ -82,10 +165,20 @@ def main() -> None:
     ap.add_argument("--side-by-side", action="store_true", help="one 1-thread fine-tune per core at once vs one "
                     "process with a thread per core (what lada repro does with the cores)")
     ap.add_argument("--rounds", type=int, default=2, help="--side-by-side: alternating rounds")
+    ap.add_argument("--step-options", action="store_true", help="eager vs channels_last, compile and bf16 "
+                    "autocast, one thread, alternating rounds")
     ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)   # internal: one fine-tune, N threads
+    ap.add_argument("--option-worker", default=None, help=argparse.SUPPRESS)     # internal: one --step-options run
+    ap.add_argument("--kind", default="finetune", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.worker is not None:
         print(json.dumps({"samples_per_s": _one_finetune(a.worker, a.steps, a.batch)}))
+        return
+    if a.option_worker is not None:
+        print(json.dumps(_option_worker(a.option_worker, a.kind, a.steps, a.batch)))
+        return
+    if a.step_options:
+        step_options(a.steps, a.batch, a.rounds)
         return
     if a.side_by_side:
         side_by_side(a.steps, a.batch, a.rounds)

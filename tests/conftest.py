@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import tempfile
 
 import numpy as np
@@ -12,9 +14,14 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
-# stage commands run inside MLflow runs: tests track into a throw-away store, never the repo's
-os.environ.setdefault("LADA_CURVES_DIR", tempfile.mkdtemp(prefix="lada-curves-"))
-os.environ.setdefault("MLFLOW_TRACKING_URI", f"sqlite:///{tempfile.mkdtemp(prefix='lada-mlflow-')}/mlflow.db")
+# stage commands run inside MLflow runs: tests track into a throw-away store, never the repo's.
+# One scratch folder per test session, made only where the caller set neither variable (a
+# default argument of setdefault would make one on every import) and removed when pytest exits.
+if "LADA_CURVES_DIR" not in os.environ or "MLFLOW_TRACKING_URI" not in os.environ:
+    _scratch = tempfile.mkdtemp(prefix="lada-tests-")
+    atexit.register(shutil.rmtree, _scratch, ignore_errors=True)
+    os.environ.setdefault("LADA_CURVES_DIR", os.path.join(_scratch, "curves"))
+    os.environ.setdefault("MLFLOW_TRACKING_URI", f"sqlite:///{_scratch}/mlflow.db")
 
 
 def make_actions(n: int, seed: int = 0, scale_t: float = 0.03, scale_r: float = 0.3) -> np.ndarray:
