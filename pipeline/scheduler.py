@@ -116,11 +116,13 @@ def save_times(path: Path, seconds: Mapping[str, float]) -> None:
 
 def expected_seconds(names: list[str], known: Mapping[str, float]) -> dict[str, float]:
     """Each stage's recorded seconds; else the median of its group's (the part before '@'); else
-    of all records; else 1 (no records at all: the critical path then counts stages)."""
+    the longest record, so a stage of a new kind starts early rather than last (at 1e9ef89 the
+    median of all records ranked the new 655-s ``eval_twin@lada`` low, and it ran alone at the end
+    of the run); else 1 (no records at all: the critical path then counts stages)."""
     groups: dict[str, list[float]] = {}
     for k, v in known.items():
         groups.setdefault(k.split("@")[0], []).append(v)
-    fallback = statistics.median(known.values()) if known else 1.0
+    fallback = max(known.values()) if known else 1.0
     return {n: known[n] if n in known else statistics.median(groups[n.split("@")[0]])
             if n.split("@")[0] in groups else fallback for n in names}
 

@@ -146,9 +146,9 @@ def test_priority_is_the_longest_chain_of_expected_seconds(toy):
     names = list(stages)
     cost = scheduler.expected_seconds(names, {"prepare": 1, "left": 10, "right": 2, "join": 1, "side": 5})
     assert scheduler.critical_path(stages, names, cost) == {"prepare": 12, "left": 11, "right": 3, "join": 1, "side": 5}
-    # no record of a stage: its group's median, else every record's, else 1 (then it counts stages)
+    # no record of a stage: its group's median, else the longest record, else 1 (then it counts stages)
     assert scheduler.expected_seconds(["finetune@c", "eval@x"], {"finetune@a": 10, "finetune@b": 30, "demos@a": 1}) \
-        == {"finetune@c": 20, "eval@x": 10}
+        == {"finetune@c": 20, "eval@x": 30}
     assert scheduler.critical_path(stages, names, scheduler.expected_seconds(names, {})) == \
         {"prepare": 3, "left": 2, "right": 2, "join": 1, "side": 1}
 
