@@ -44,16 +44,35 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 
+def _train(kind: str, threads: int, steps: int, batch: int, skip: int = 1, **cfg) -> tuple[list[float], list[float]]:
+    """One ``kind`` run (pretrain | finetune) on in-memory frames (128 px, 4 batches of training
+    items): (samples/s of the steps after the first ``skip``, the loss of every step). ``cfg``: more
+    config fields (pretraining's ``variant``, fine-tuning's ``augment``); fine-tuning uses chunk 8."""
+    from train_fixtures import FinetuneItems, PretrainItems
+    from lada.train import FinetuneConfig, PretrainConfig, finetune, pretrain
+    speeds: list[float] = []
+    curve: list[float] = []
+
+    def log(m, s):
+        if "samples_per_s" in m:
+            curve.append(m["loss"])
+            if s > skip:
+                speeds.append(m["samples_per_s"])
+    common = dict(threads=threads, batch_size=batch, steps=steps, eval_every=10**6, eval_batches=1,
+                  checkpoint_every=10**6, **cfg)
+    with tempfile.TemporaryDirectory() as d:
+        if kind == "pretrain":
+            pretrain(PretrainConfig(**common), d, log_fn=log,
+                     train_data=PretrainItems(4 * batch, size=128), heldout_data=PretrainItems(batch, size=128, seed=1))
+        else:
+            finetune(FinetuneConfig(model={"chunk": 8}, **common), d, log_fn=log,
+                     train_data=FinetuneItems(4 * batch, size=128, chunk=8), heldout_data=FinetuneItems(batch, size=128, chunk=8))
+    return speeds, curve
+
+
 def _one_finetune(threads: int, steps: int, batch: int) -> float:
     """Median samples/s of the default profile's fine-tuning step (in-memory frames)."""
-    from train_fixtures import FinetuneItems
-    from lada.train import FinetuneConfig, finetune
-    speeds: list[float] = []
-    with tempfile.TemporaryDirectory() as d:
-        finetune(FinetuneConfig(model={"chunk": 8}, threads=threads, batch_size=batch, steps=steps, eval_every=10**6,
-                                eval_batches=1, checkpoint_every=10**6, augment={"enabled": False}), d,
-                 log_fn=lambda m, s: speeds.append(m["samples_per_s"]) if "samples_per_s" in m and s > 1 else None,
-                 train_data=FinetuneItems(4 * batch, size=128, chunk=8), heldout_data=FinetuneItems(batch, size=128, chunk=8))
+    speeds, _ = _train("finetune", threads, steps, batch, augment={"enabled": False})
     return float(torch.tensor(speeds).median())
 
 
@@ -85,25 +104,9 @@ def _apply_option(option: str) -> None:
 def _option_worker(option: str, kind: str, steps: int, batch: int) -> dict:
     """One run of ``kind`` (pretrain | finetune) at one thread with ``option``: median samples/s over
     the steps after the first two (compilation happens in the first) and the per-step losses."""
-    from train_fixtures import FinetuneItems, PretrainItems
-    from lada.train import FinetuneConfig, PretrainConfig, finetune, pretrain
     _apply_option(option)
-    speeds: list[float] = []
-    curve: list[float] = []
-
-    def log(m, s):
-        if "samples_per_s" in m:
-            curve.append(m["loss"])
-            if s > 2:
-                speeds.append(m["samples_per_s"])
-    common = dict(threads=1, batch_size=batch, steps=steps, eval_every=10**6, eval_batches=1, checkpoint_every=10**6)
-    with tempfile.TemporaryDirectory() as d:
-        if kind == "pretrain":
-            pretrain(PretrainConfig(variant="lada", **common), d, log_fn=log,
-                     train_data=PretrainItems(4 * batch, size=128), heldout_data=PretrainItems(batch, size=128, seed=1))
-        else:
-            finetune(FinetuneConfig(model={"chunk": 8}, augment={"enabled": False}, **common), d, log_fn=log,
-                     train_data=FinetuneItems(4 * batch, size=128, chunk=8), heldout_data=FinetuneItems(batch, size=128, chunk=8))
+    cfg = {"variant": "lada"} if kind == "pretrain" else {"augment": {"enabled": False}}
+    speeds, curve = _train(kind, 1, steps, batch, skip=2, **cfg)
     return {"samples_per_s": float(torch.tensor(speeds).median()), "losses": curve}
 
 
@@ -183,39 +186,16 @@ def main() -> None:
     if a.side_by_side:
         side_by_side(a.steps, a.batch, a.rounds)
         return
-    from train_fixtures import FinetuneItems, PretrainItems
-    from lada.train import FinetuneConfig, PretrainConfig, finetune, pretrain
     settings = [int(t) for t in a.threads.split(",")]
     default_threads = torch.get_num_threads()
-    common = dict(batch_size=a.batch, steps=a.steps, eval_every=10**6, eval_batches=1, checkpoint_every=10**6)
     rates: dict[tuple[str, int], tuple[float, float]] = {}
     losses: dict[tuple[str, int], list[float]] = {}
-
-    def record(key, speeds, curve):
-        def log(m, s):
-            if "samples_per_s" in m:
-                curve.append(m["loss"])
-                if s > 1:
-                    speeds.append(m["samples_per_s"])
-        return log
-
     for t in settings:
-        for variant in a.variants.split(","):
-            speeds: list[float] = []
-            curve: list[float] = []
-            with tempfile.TemporaryDirectory() as d:
-                pretrain(PretrainConfig(variant=variant, threads=t, **common), d, log_fn=record(None, speeds, curve),
-                         train_data=PretrainItems(4 * a.batch, size=128), heldout_data=PretrainItems(a.batch, size=128, seed=1))
-            rates[(f"pretrain/{variant}", t)] = (max(speeds), float(torch.tensor(speeds).median()))
-            losses[(f"pretrain/{variant}", t)] = curve
         # the default profile fine-tunes every parameter without augmentation (params.yaml)
-        for key, model, extra in (("finetune/l1", {"chunk": 8}, {}),
-                                  ("finetune/l1 default", {"chunk": 8}, {"augment": {"enabled": False}})):
-            speeds, curve = [], []
-            with tempfile.TemporaryDirectory() as d:
-                finetune(FinetuneConfig(model=model, threads=t, **common, **extra), d, log_fn=record(None, speeds, curve),
-                         train_data=FinetuneItems(4 * a.batch, size=128, chunk=8),
-                         heldout_data=FinetuneItems(a.batch, size=128, chunk=8))
+        runs = [(f"pretrain/{v}", "pretrain", {"variant": v}) for v in a.variants.split(",")] + [
+            ("finetune/l1", "finetune", {}), ("finetune/l1 default", "finetune", {"augment": {"enabled": False}})]
+        for key, kind, cfg in runs:
+            speeds, curve = _train(kind, t, a.steps, a.batch, **cfg)
             rates[(key, t)] = (max(speeds), float(torch.tensor(speeds).median()))
             losses[(key, t)] = curve
     from lada.model import ModelConfig, open_clip_module
