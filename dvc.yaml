@@ -346,6 +346,25 @@ stages:
         - reports/metrics/mimicgen_multitask@${item}.json:
             cache: false
 
+  experts_robustness:                      # Table R's expert row: once, read by every eval_robustness
+    cmd: lada experts_robustness
+    deps:
+      - lada/sim
+      - lada/stats.py
+      - lada/data/rlds.py                  # lada.sim.demos.report
+      - lada/data/rlds_features.py
+      - lada/data/tfrecord_io.py
+      - pipeline/stages/robustness.py
+    params:
+      - profile
+      - robustness
+      - eval.libero.suites
+      - eval.libero.tasks
+      - eval.libero.workers
+    metrics:
+      - reports/metrics/experts_robustness.json:
+          cache: false
+
   eval_robustness:                         # the robustness table (docs/robustness.md)
     foreach: ${variants}
     do:
@@ -353,6 +372,7 @@ stages:
       deps:
         - models/finetune/${item}-libero
         - reports/metrics/eval_libero@${item}.json
+        - reports/metrics/experts_robustness.json
         - lada/sim
         - lada/policy.py
         - lada/hashing.py

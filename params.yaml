@@ -201,14 +201,16 @@ eval:                            # protocols of DESIGN.md; fewer tasks and trial
     tasks: {libero_spatial: [2], libero_object: [0], libero_goal: [1], libero_10: [5]}  # paper: all 10
     trials: 20                   # official init states per task (paper: 50); every variant the same 20
     workers: 1                   # one process a stage, its core's (`lada repro` runs two stages at once)
-    envs_per_worker: 4           # envs a worker steps in lockstep, policy queries batched (1: one env a
-                                 # worker; 4 vs 1: 2.7x episodes/s, python benchmarks/rollout.py --only batched)
+    envs_per_worker: 1           # one env a worker: 4 envs with batched queries ran 1.00-1.06x the episodes/s
+                                 # (the tiny policy is ~7 % of a rollout: bound 1.06x) and, with a trained
+                                 # model, other steps in 8 of 16 episodes (batched rows differ in float
+                                 # rounding; python benchmarks/rollout.py --only batched [--checkpoint])
     videos_per_task: 1
   mimicgen:
     suites: [Stack_D0, StackThree_D0, Threading_D0]   # the multi-task study's three (paper: all nine)
     trials: 7                    # saved init states per variant: 21 episodes a model (paper: 50 each)
     workers: 1
-    envs_per_worker: 4
+    envs_per_worker: 1           # as eval.libero
     videos_per_task: 0
 
 generalization:                  # LIBERO-Goal (paper §4.3); the held-out instruction lists are frozen here

@@ -124,14 +124,14 @@ def step_and_frame_ms(env, task, rounds: int = 5) -> tuple[float, float]:
 
 
 class FreshLadaPolicy:
-    """Picklable factory of a LaDA policy without a checkpoint: the default tiny model at a fixed
+    """Picklable factory of a LaDA policy without a checkpoint: the profile's tiny model at a fixed
     random init (torch seed 0, the same in every worker) and a normaliser of fixed statistics."""
 
-    def __init__(self, chunk: int = 8) -> None:
-        self.chunk = chunk
+    def __init__(self, chunk: int = 8, clip_model: str = "lada-tiny-rn") -> None:
+        self.chunk, self.clip_model = chunk, clip_model
 
     def identity(self) -> str:
-        return f"benchmarks.rollout.FreshLadaPolicy(chunk={self.chunk})"
+        return f"benchmarks.rollout.FreshLadaPolicy(chunk={self.chunk}, clip_model={self.clip_model})"
 
     def __call__(self):
         import torch
@@ -140,44 +140,115 @@ class FreshLadaPolicy:
         from lada.primitives import PrimitiveSpec
         from lada.train.normalize import ActionNormalizer, compute_stats
         torch.manual_seed(0)
-        model = LadaModel(ModelConfig(chunk=self.chunk, pretrained=None), PrimitiveSpec.from_params({})).eval()
+        model = LadaModel(ModelConfig(clip_model=self.clip_model, chunk=self.chunk, pretrained=None),
+                          PrimitiveSpec.from_params({})).eval()
         acts = np.random.default_rng(0).normal(0, [0.01] * 3 + [0.05] * 3 + [0.5], (256, 7))
         acts[:, 6] = acts[:, 6] > 0
         return LadaPolicy(model, ActionNormalizer(compute_stats(acts.astype(np.float32)), "q01_q99"), 1.0)
 
 
+class TimedFactory:
+    """Wraps a policy factory; the policies it builds add the seconds of their queries (``predict``,
+    ``predict_batch``) to ``self.seconds`` and the queries they answered to ``self.queries``.
+    In-process evaluation only (workers=0): the evaluator calls this very object, so the share of a
+    rollout spent in the policy can be read off it."""
+
+    def __init__(self, factory) -> None:
+        self.factory, self.seconds, self.queries = factory, 0.0, 0
+
+    def identity(self) -> str:
+        ident = getattr(self.factory, "identity", None)
+        return ident() if callable(ident) else repr(self.factory)
+
+    def __call__(self):
+        policy, timer = self.factory(), self
+
+        def timed(fn, batched: bool):
+            def call(images, instructions):
+                t0 = time.perf_counter()
+                try:
+                    return fn(images, instructions)
+                finally:
+                    timer.seconds += time.perf_counter() - t0
+                    timer.queries += len(instructions) if batched else 1
+            return call
+
+        for name in ("predict", "predict_batch"):
+            if hasattr(policy, name):
+                setattr(policy, name, timed(getattr(policy, name), name == "predict_batch"))
+        return policy
+
+
+def profile_render(path: str = "params.yaml") -> dict:
+    """The default profile's LIBERO evaluation frames: params ``render`` (meshes, reflections,
+    multisample) at ``render.image_size.libero``."""
+    import yaml
+
+    render = dict(yaml.safe_load(Path(path).read_text()).get("render") or {})
+    size = (render.pop("image_size", None) or {}).get("libero", 128)
+    return {**render, "image_size": int(size)}
+
+
+def profile_clip_model(path: str = "params.yaml") -> str:
+    import yaml
+
+    return str((yaml.safe_load(Path(path).read_text()).get("model") or {}).get("clip_model", "lada-tiny-rn"))
+
+
 def batched(args) -> dict[str, float]:
-    """W workers x E envs (batched queries) vs W workers x 1 env, LaDA policy, same episodes."""
+    """W workers x E envs (batched queries) vs W workers x 1 env, a LaDA policy, the same episodes
+    in alternating rounds. In-process (W = 0) it also measures the policy's share p of the one-env
+    rollout, which bounds what batching can gain: 1 / (1 - p + p / E), if a batch of E queries cost
+    no more than one."""
     from lada.policy import PolicyFactory
     from lada.sim.base import get_suite
     from lada.sim.rollout import evaluate, read_records
 
     tasks = get_suite("libero_object")[: args.tasks]
-    # the pipeline's evaluation frames: params render options (reflections/multisample off), 128 px
-    over = {"max_steps": args.batch_max_steps, "action_chunk": 8, "image_size": 128, "reflections": False,
-            "multisample": False}
-    factory = PolicyFactory(args.checkpoint) if args.checkpoint else FreshLadaPolicy(8)
+    over = {**profile_render(), "max_steps": args.batch_max_steps}
+    if not args.checkpoint:
+        over["action_chunk"] = 8
+    base = PolicyFactory(args.checkpoint) if args.checkpoint else FreshLadaPolicy(8, args.clip_model or profile_clip_model())
     inits = list(range(args.batch_episodes // len(tasks)))
     n = len(inits) * len(tasks)
-    res: dict[str, float] = {}
-    outcomes = {}
+    seconds = {1: 0.0, args.envs: 0.0}
+    policy_s = {1: 0.0, args.envs: 0.0}
+    queries = {1: 0, args.envs: 0}
+    outcomes: dict[int, list] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for e in (1, args.envs):
-            if args.workers == 0:
-                # in-process: build this run's e envs (and load the model) out of the timing, so the
-                # ratio is the steady state of a long evaluation, not env construction
+        factory = TimedFactory(base)
+        if args.workers == 0:
+            # in-process: build each run's envs (and load the model) out of the timing, so the
+            # ratio is the steady state of a long evaluation, not env construction
+            for e in seconds:
                 evaluate(factory, tasks, over, workers=0, out_parquet=Path(tmp) / f"warm{e}.parquet",
                          inits=list(range(e)), envs_per_worker=e)
-            t0 = time.perf_counter()
-            evaluate(factory, tasks, over, workers=args.workers, out_parquet=Path(tmp) / f"e{e}.parquet",
-                     inits=inits, envs_per_worker=e)
-            res[f"episodes_per_s_{args.workers}w_x_{e}env"] = n / (time.perf_counter() - t0)
-            outcomes[e] = sorted((r["task_id"], r["init_index"], r["success"], r["steps"])
-                                 for r in read_records(Path(tmp) / f"e{e}.parquet"))
-    res["batched_vs_one_env_per_worker"] = (res[f"episodes_per_s_{args.workers}w_x_{args.envs}env"]
-                                            / res[f"episodes_per_s_{args.workers}w_x_1env"])
+        for r in range(args.batch_rounds):
+            for e in (seconds if r % 2 == 0 else reversed(list(seconds))):
+                factory.seconds, factory.queries = 0.0, 0
+                out = Path(tmp) / f"e{e}_r{r}.parquet"
+                t0 = time.perf_counter()
+                evaluate(factory, tasks, over, workers=args.workers, out_parquet=out, inits=inits, envs_per_worker=e)
+                seconds[e] += time.perf_counter() - t0
+                policy_s[e] += factory.seconds
+                queries[e] += factory.queries
+                rec = sorted((x["task_id"], x["init_index"], x["success"], x["steps"]) for x in read_records(out))
+                assert outcomes.setdefault(e, rec) == rec, f"E={e}: outcomes changed between rounds"
+                outcomes[e] = rec
+    E = args.envs
+    res: dict[str, float] = {f"episodes_per_s_{args.workers}w_x_{e}env": args.batch_rounds * n / s for e, s in seconds.items()}
+    res["batched_vs_one_env_per_worker"] = seconds[1] / seconds[E]
+    if args.workers == 0:
+        p = policy_s[1] / seconds[1]
+        res["policy_share_1env"] = p
+        res["policy_ms_a_query_1env"] = 1e3 * policy_s[1] / max(1, queries[1])
+        res[f"policy_ms_a_query_{E}env"] = 1e3 * policy_s[E] / max(1, queries[E])
+        res["bound_if_a_batch_cost_one_query"] = 1.0 / (1.0 - p + p / E)
     res["episodes"] = n
-    res["same_outcomes"] = float(outcomes[1] == outcomes[args.envs])
+    res["same_outcomes"] = float(outcomes[1] == outcomes[E])
+    res["episodes_differing"] = float(sum(a != b for a, b in zip(outcomes[1], outcomes[E])))
+    res["successes_1env"] = float(sum(o[2] for o in outcomes[1]))
+    res[f"successes_{E}env"] = float(sum(o[2] for o in outcomes[E]))
     return res
 
 
@@ -192,8 +263,11 @@ def main() -> None:
     ap.add_argument("--tasks", type=int, default=1, help="batched section: libero_object tasks")
     ap.add_argument("--batch-episodes", type=int, default=16, help="batched section: episodes (over the tasks)")
     ap.add_argument("--batch-max-steps", type=int, default=160, help="batched section: steps an episode")
+    ap.add_argument("--batch-rounds", type=int, default=2, help="batched section: alternating rounds of each setting")
     ap.add_argument("--checkpoint", default=None, help="batched section: a fine-tuned checkpoint (default: "
-                    "the tiny model at a fixed random init)")
+                    "the profile's model at a fixed random init)")
+    ap.add_argument("--clip-model", default=None, help="batched section, no --checkpoint: the model "
+                    "(default: params.yaml model.clip_model; e.g. lada-tiny, the 96-px ViT)")
     ap.add_argument("--step-rounds", type=int, default=6, help="step section: init states (one expert episode each)")
     ap.add_argument("--step-steps", type=int, default=60, help="step section: control steps an episode")
     args = ap.parse_args()
@@ -209,7 +283,9 @@ def main() -> None:
         res["load_avg_1min"] = os.getloadavg()[0]
         print(json.dumps({k: round(v, 3) for k, v in res.items()}, indent=1))
         r = res["batched_vs_one_env_per_worker"]
-        print(f"{'batched_vs_one_env_per_worker':30s} {r:6.2f}  (target >= 1.5)  {'ok' if r >= 1.5 else 'BELOW'}")
+        bound = res.get("bound_if_a_batch_cost_one_query")
+        print(f"{'batched_vs_one_env_per_worker':30s} {r:6.2f}  (target >= 1.5)  {'ok' if r >= 1.5 else 'BELOW'}"
+              + (f"  bound {bound:.2f} at policy share {res['policy_share_1env']:.3f}" if bound else ""))
         return
     from lada.sim.base import get_suite
     from lada.sim.pool import LOCAL_CACHE

@@ -14,19 +14,21 @@ median to the default's, and the largest difference of its per-step loss curve f
 with augmentation; ``finetune/l1 default`` is the default profile's fine-tuning
 (``finetune.freeze: none``, ``finetune.augment.enabled: false``).
 
-``--side-by-side`` measures what ``lada repro`` does with the cores (pipeline/scheduler.py): the
-machine's training throughput with one process per core at one thread each, running at once, each
-pinned to its core, against one process with one thread per core (the old default), in alternating
-rounds of the same steps. The samples/s of each are the sums over processes of their median step
-rates; the last line is ``side by side: N x 1 thread X samples/s vs 1 x N threads Y samples/s (R.RRx)``.
+``--side-by-side`` measures what ``lada repro`` does with the cores (pipeline/scheduler.py), for
+pretraining (lada) and fine-tuning: the machine's training throughput with one process per core at
+one thread each, running at once, each pinned to its core, with the library's NHWC image tower,
+against the default before issue 21: one process with one thread per core and the tower in NCHW.
+Rounds of the same steps alternate. The samples/s of each are the sums over processes of their
+median step rates; each kind's last line is
+``side by side, <kind>: N x 1 thread X samples/s vs 1 x N threads Y samples/s (R.RRx)``.
 
-``--step-options`` measures the CPU options issue 21 names against the eager fp32 step, each in its
-own one-thread process, in alternating rounds: ``channels_last`` (the image tower and its input in
-NHWC), ``compile`` (``torch.compile`` of the image tower, used where gradients are on, timed after
-its compilation) and ``bf16`` (CPU autocast to bfloat16 around the forward). The options are
-applied here, from outside the library: none of them is a training option, because none measured
-a gain worth its cost (docs/measurements.md). For pretraining (lada) and fine-tuning it prints each
-option's median samples/s, its ratio to eager and its largest per-step loss difference from eager.
+``--step-options`` measures the CPU options issue 21 names, each in its own one-thread process,
+in alternating rounds: ``nchw`` (the image tower in NCHW, as before 2026-12-17: the baseline),
+``default`` (the library: a ModifiedResNet tower in NHWC), ``compile`` (``torch.compile`` of the
+image tower, used where gradients are on, timed after its compilation) and ``bf16`` (CPU autocast
+to bfloat16 around the forward), the last two on top of the library. They are applied here, from
+outside the library. For pretraining (lada) and fine-tuning it prints each option's median
+samples/s, its ratio to ``nchw`` and its largest per-step loss difference from ``nchw``.
 """
 
 from __future__ import annotations
@@ -70,43 +72,49 @@ def _train(kind: str, threads: int, steps: int, batch: int, skip: int = 1, **cfg
     return speeds, curve
 
 
-def _one_finetune(threads: int, steps: int, batch: int) -> float:
-    """Median samples/s of the default profile's fine-tuning step (in-memory frames)."""
-    speeds, _ = _train("finetune", threads, steps, batch, augment={"enabled": False})
-    return float(torch.tensor(speeds).median())
-
-
-STEP_OPTIONS = ("eager", "channels_last", "compile", "bf16")
+STEP_OPTIONS = ("nchw", "default", "compile", "bf16")
 
 
 def _apply_option(option: str) -> None:
-    """Patch the library for one ``--step-options`` candidate (this worker process only)."""
+    """Patch the library for one ``--step-options`` candidate (this worker process only): ``nchw``
+    the image tower as it ran before 2026-12-17 (NCHW), ``default`` the library as it is (a
+    ModifiedResNet in NHWC, lada/model.py), ``compile`` and ``bf16`` on top of the library."""
     import lada.model as M
     import lada.train.loop as L
     if option == "bf16":
         L.nullcontext = lambda: torch.autocast("cpu", dtype=torch.bfloat16)   # the engine's non-CUDA context
-    elif option in ("channels_last", "compile"):
+    elif option == "nchw":
+        init = M.LadaModel.__init__
+
+        def nchw_init(self, *a, **k):
+            init(self, *a, **k)
+            self._channels_last = False
+            self.clip.visual.to(memory_format=torch.contiguous_format)
+        M.LadaModel.__init__ = nchw_init
+    elif option == "compile":
+        encode = M.LadaModel.encode_image
+
         def encode_image(self, pixels):
-            if option == "channels_last":
-                self.clip.visual.to(memory_format=torch.channels_last)
-                return self.clip.encode_image(pixels.contiguous(memory_format=torch.channels_last))
             if not torch.is_grad_enabled():
-                return self.clip.encode_image(pixels)
+                return encode(self, pixels)
             fast = self.__dict__.get("_compiled_visual")      # not a registered submodule: no state_dict keys
             if fast is None:
                 fast = self.__dict__["_compiled_visual"] = torch.compile(self.clip.visual, dynamic=False)
+            if self._channels_last:
+                pixels = pixels.contiguous(memory_format=torch.channels_last)
             return fast(pixels)
         M.LadaModel.encode_image = encode_image
-    elif option != "eager":
+    elif option != "default":
         raise SystemExit(f"unknown step option {option!r}; choose from {', '.join(STEP_OPTIONS)}")
 
 
-def _option_worker(option: str, kind: str, steps: int, batch: int) -> dict:
-    """One run of ``kind`` (pretrain | finetune) at one thread with ``option``: median samples/s over
-    the steps after the first two (compilation happens in the first) and the per-step losses."""
+def _option_worker(option: str, kind: str, threads: int, steps: int, batch: int, skip: int = 2) -> dict:
+    """One run of ``kind`` (pretrain | finetune, the default profile's) at ``threads`` with
+    ``option``: median samples/s over the steps after the first ``skip`` (compilation happens in
+    the first) and the per-step losses."""
     _apply_option(option)
     cfg = {"variant": "lada"} if kind == "pretrain" else {"augment": {"enabled": False}}
-    speeds, curve = _train(kind, 1, steps, batch, skip=2, **cfg)
+    speeds, curve = _train(kind, threads, steps, batch, skip=skip, **cfg)
     return {"samples_per_s": float(torch.tensor(speeds).median()), "losses": curve}
 
 
@@ -117,7 +125,7 @@ def step_options(steps: int, batch: int, rounds: int) -> None:
         curves: dict[str, list[float]] = {}
         for _ in range(rounds):
             for option in STEP_OPTIONS:
-                out = subprocess.run([sys.executable, __file__, "--option-worker", option, "--kind", kind,
+                out = subprocess.run([sys.executable, __file__, "--option-worker", option, "--kind", kind, "--worker", "1",
                                       "--steps", str(steps), "--batch", str(batch)], capture_output=True, text=True,
                                      preexec_fn=lambda: os.sched_setaffinity(0, core))
                 if out.returncode:
@@ -125,23 +133,26 @@ def step_options(steps: int, batch: int, rounds: int) -> None:
                 res = json.loads(out.stdout.strip().splitlines()[-1])
                 rates[option].append(res["samples_per_s"])
                 curves[option] = res["losses"]
-        base = float(torch.tensor(rates["eager"]).median())
+        base = float(torch.tensor(rates["nchw"]).median())
         for option in STEP_OPTIONS:
             med = float(torch.tensor(rates[option]).median())
-            dl = max(abs(x - y) for x, y in zip(curves[option], curves["eager"]))
+            dl = max(abs(x - y) for x, y in zip(curves[option], curves["nchw"]))
             print(f"{kind:8s} {option:13s} median {med:6.1f} samples/s ({', '.join(f'{x:.1f}' for x in rates[option])})  "
-                  f"vs eager {med / base:4.2f}x  max |loss - loss(eager)| {dl:.2e}", flush=True)
+                  f"vs nchw {med / base:4.2f}x  max |loss - loss(nchw)| {dl:.2e}", flush=True)
     print(f"batch {batch}, {steps} steps, 1 thread, {rounds} rounds; load_avg_1min {os.getloadavg()[0]:.2f}")
 
 
 def side_by_side(steps: int, batch: int, rounds: int) -> None:
+    """For pretraining and fine-tuning: today's default use of the cores (one 1-thread process per
+    core at once, each pinned, the library's NHWC tower) against the default before issue 21 (one
+    process with a thread per core, NCHW), in alternating rounds of the same steps."""
     cores = sorted(os.sched_getaffinity(0))
     n = len(cores)
 
-    def launch(threads: int, core_set: list[int]) -> subprocess.Popen:
-        return subprocess.Popen([sys.executable, __file__, "--worker", str(threads), "--steps", str(steps),
-                                 "--batch", str(batch)], stdout=subprocess.PIPE, text=True,
-                                preexec_fn=lambda: os.sched_setaffinity(0, core_set))
+    def launch(kind: str, option: str, threads: int, core_set: list[int]) -> subprocess.Popen:
+        return subprocess.Popen([sys.executable, __file__, "--option-worker", option, "--kind", kind,
+                                 "--worker", str(threads), "--steps", str(steps), "--batch", str(batch)],
+                                stdout=subprocess.PIPE, text=True, preexec_fn=lambda: os.sched_setaffinity(0, core_set))
 
     def rate(procs: list[subprocess.Popen]) -> float:
         outs = [p.communicate()[0] for p in procs]
@@ -149,14 +160,16 @@ def side_by_side(steps: int, batch: int, rounds: int) -> None:
             raise SystemExit(f"a worker failed: {outs}")
         return sum(json.loads(o.strip().splitlines()[-1])["samples_per_s"] for o in outs)
 
-    one, many = [], []
-    for r in range(rounds):
-        one.append(rate([launch(n, cores)]))
-        many.append(rate([launch(1, [c]) for c in cores]))
-        print(f"round {r + 1}: {n} x 1 thread {many[-1]:.1f} samples/s, 1 x {n} threads {one[-1]:.1f} samples/s "
-              f"(load_avg_1min {os.getloadavg()[0]:.2f})", flush=True)
-    a, b = sum(many) / rounds, sum(one) / rounds
-    print(f"side by side: {n} x 1 thread {a:.1f} samples/s vs 1 x {n} threads {b:.1f} samples/s ({a / b:.2f}x)")
+    for kind in ("pretrain", "finetune"):
+        one, many = [], []
+        for r in range(rounds):
+            one.append(rate([launch(kind, "nchw", n, cores)]))
+            many.append(rate([launch(kind, "default", 1, [c]) for c in cores]))
+            print(f"{kind} round {r + 1}: {n} x 1 thread {many[-1]:.1f} samples/s, 1 x {n} threads (nchw) {one[-1]:.1f} "
+                  f"samples/s (load_avg_1min {os.getloadavg()[0]:.2f})", flush=True)
+        a, b = sum(many) / rounds, sum(one) / rounds
+        print(f"side by side, {kind}: {n} x 1 thread {a:.1f} samples/s vs 1 x {n} threads {b:.1f} samples/s ({a / b:.2f}x)",
+              flush=True)
 
 
 def main() -> None:
@@ -165,20 +178,17 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--threads", default="0,1,2", help="thread settings, in order (0 = process default; run it first)")
     ap.add_argument("--variants", default="lada,no_scl,no_aw,clip_rt")
-    ap.add_argument("--side-by-side", action="store_true", help="one 1-thread fine-tune per core at once vs one "
+    ap.add_argument("--side-by-side", action="store_true", help="one 1-thread training per core at once vs one "
                     "process with a thread per core (what lada repro does with the cores)")
     ap.add_argument("--rounds", type=int, default=2, help="--side-by-side: alternating rounds")
-    ap.add_argument("--step-options", action="store_true", help="eager vs channels_last, compile and bf16 "
+    ap.add_argument("--step-options", action="store_true", help="nchw vs the default (NHWC), compile and bf16 "
                     "autocast, one thread, alternating rounds")
-    ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)   # internal: one fine-tune, N threads
-    ap.add_argument("--option-worker", default=None, help=argparse.SUPPRESS)     # internal: one --step-options run
+    ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)   # internal: a worker's threads
+    ap.add_argument("--option-worker", default=None, help=argparse.SUPPRESS)     # internal: one run with an option
     ap.add_argument("--kind", default="finetune", help=argparse.SUPPRESS)
     a = ap.parse_args()
-    if a.worker is not None:
-        print(json.dumps({"samples_per_s": _one_finetune(a.worker, a.steps, a.batch)}))
-        return
     if a.option_worker is not None:
-        print(json.dumps(_option_worker(a.option_worker, a.kind, a.steps, a.batch)))
+        print(json.dumps(_option_worker(a.option_worker, a.kind, a.worker or 1, a.steps, a.batch)))
         return
     if a.step_options:
         step_options(a.steps, a.batch, a.rounds)

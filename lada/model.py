@@ -123,6 +123,15 @@ class LadaModel(nn.Module):
         with _quiet_random_init(weights_follow and not cfg.pretrained):
             clip, _, _ = oc.create_model_and_transforms(cfg.clip_model, pretrained=cfg.pretrained)
         self.clip = clip
+        # A convolutional image tower (the default profile's ModifiedResNet) runs in NHWC: on this
+        # CPU oneDNN's convolutions are faster in it (a pretraining step 1.24x, fine-tuning 1.03x at
+        # one thread, benchmarks/train.py --step-options) and give the same numbers bit for bit
+        # (tests/test_model.py). A ViT keeps NCHW: its one convolution is the patch embedding.
+        from open_clip.modified_resnet import ModifiedResNet
+
+        self._channels_last = isinstance(clip.visual, ModifiedResNet)
+        if self._channels_last:
+            clip.visual.to(memory_format=torch.channels_last)
         self._tokenizer = oc.get_tokenizer(cfg.clip_model)
         self._token_cache: dict[str, torch.Tensor] = {}        # see tokenize()
         size = clip.visual.image_size
@@ -178,6 +187,8 @@ class LadaModel(nn.Module):
 
     # ---- features -----------------------------------------------------------------------------
     def encode_image(self, pixels: torch.Tensor) -> torch.Tensor:          # (B, 3, S, S) -> (B, E)
+        if self._channels_last:
+            pixels = pixels.contiguous(memory_format=torch.channels_last)
         return self.clip.encode_image(pixels)
 
     def encode_text(self, tokens: torch.Tensor, trim: bool = False) -> torch.Tensor:   # (B, L) -> (B, E)

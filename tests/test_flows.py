@@ -293,6 +293,7 @@ STAGE_CODE = {
     "eval_mimicgen": ["lada/sim/rollout.py", "lada/policy.py", "pipeline/stages/evaluate.py"],
     "eval_generalization": ["lada/sim/rollout.py", "lada/policy.py", "pipeline/stages/studies.py", "pipeline/stages/evaluate.py"],
     "mimicgen_multitask": ["lada/sim/rollout.py", "lada/policy.py", "pipeline/stages/studies.py", "pipeline/stages/evaluate.py"],
+    "experts_robustness": ["lada/sim/demos.py", "pipeline/stages/robustness.py"],
     "eval_robustness": ["lada/sim/rollout.py", "lada/sim/demos.py", "lada/policy.py", "pipeline/stages/robustness.py",
                         "pipeline/stages/evaluate.py"],
     "eval_twin": ["lada/sim/rollout.py", "lada/sim/demos.py", "lada/policy.py", "pipeline/stages/robustness.py",

@@ -140,3 +140,50 @@ def test_trimmed_text_encoding_is_the_full_context_function_with_its_gradients(t
     assert float(g_full["positional_embedding"][eot + 1:].abs().max()) == 0.0
     # descriptions take the same switch
     torch.testing.assert_close(m.encode_descriptions(texts, trim=True), m.encode_descriptions(texts), atol=1e-5, rtol=1e-4)
+
+
+def test_channels_last_resnet_tower_computes_the_nchw_numbers_bit_for_bit():
+    """The default ModifiedResNet tower runs in NHWC (lada/model.py says why); three full-objective
+    training steps give the same losses, gradients and weights, bit for bit, as an NCHW copy."""
+    torch.manual_seed(0)
+    nhwc = LadaModel(ModelConfig(chunk=4))
+    assert nhwc._channels_last and nhwc.clip.visual.conv1.weight.is_contiguous(memory_format=torch.channels_last)
+    nchw = copy.deepcopy(nhwc)
+    nchw._channels_last = False
+    nchw.clip.visual.to(memory_format=torch.contiguous_format)
+    assert nchw.clip.visual.conv1.weight.is_contiguous()
+    opts = [torch.optim.AdamW(m.parameters(), lr=1e-3) for m in (nhwc, nchw)]
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)          # the training default; the kernels' blocking is then the same
+    try:
+        for step in range(3):
+            images, instr, p, desc = _batch(nhwc, seed=step)
+            ids = {k: torch.as_tensor(v, dtype=torch.long) for k, v in p._asdict().items()}
+            S = soft_label_matrix(ids["translation"], ids["rotation"], ids["gripper"], weights=(4, 2, 1))
+            losses = []
+            for m, opt in zip((nhwc, nchw), opts):
+                A = m.action_embedding(m.preprocess(images), m.tokenize(instr))
+                loss = (dual_path_contrastive(A, m.encode_descriptions(desc), S, temperature=0.07, lam=1.0)["L_CL"]
+                        + imitation_loss(m.primitive_logits(A), ids) + m.predict_actions(A).square().mean())
+                opt.zero_grad()
+                loss.backward()
+                losses.append(loss.detach())
+            assert torch.equal(losses[0], losses[1]), step
+            for (n, a), b in zip(nhwc.named_parameters(), nchw.parameters()):
+                assert (a.grad is None) == (b.grad is None) and (a.grad is None or torch.equal(a.grad, b.grad)), n
+            for opt in opts:
+                opt.step()
+        for (n, a), b in zip(nhwc.state_dict().items(), nchw.state_dict().values()):
+            assert torch.equal(a, b), n
+        nhwc.eval(), nchw.eval()
+        images, instr, _, _ = _batch(nhwc, seed=9)
+        with torch.no_grad():
+            assert torch.equal(nhwc.action_embedding(nhwc.preprocess(images), nhwc.tokenize(instr)),
+                               nchw.action_embedding(nchw.preprocess(images), nchw.tokenize(instr)))
+    finally:
+        torch.set_num_threads(prev)
+
+
+def test_vit_tower_keeps_nchw():
+    m = LadaModel(ModelConfig(clip_model="lada-tiny", chunk=4))
+    assert not m._channels_last

@@ -3,6 +3,8 @@ pairing with the unperturbed episodes, and the table `lada tables` writes from t
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from lada import report_robustness as RR
@@ -108,7 +110,12 @@ def test_the_stage_pairs_a_perturbed_evaluation_with_the_unperturbed_one_and_tab
                                  "--out", "evals/libero/lada"])
     assert r.exit_code == 0, r.output + repr(r.exception)
     r = CliRunner().invoke(app, ["eval_robustness", "--variant", "lada", "--checkpoint", ck, "--out", "evals/robustness"])
+    assert r.exit_code != 0 and "experts_robustness" in r.output        # the shared experts come first
+    r = CliRunner().invoke(app, ["experts_robustness"])
     assert r.exit_code == 0, r.output + repr(r.exception)
+    r = CliRunner().invoke(app, ["eval_robustness", "--variant", "lada", "--checkpoint", ck, "--out", "evals/robustness"])
+    assert r.exit_code == 0, r.output + repr(r.exception)
+    experts = json.loads((tmp_path / "reports/metrics/experts_robustness.json").read_text())
     m = json.loads((tmp_path / "reports/metrics/eval_robustness@lada.json").read_text())
     assert m["benchmark"] == "robustness" and m["profile"] == "test (tiny)" and m["family_order"] == ["swap", "light"]
     swap, light = m["families"]["swap"], m["families"]["light"]
@@ -118,6 +125,7 @@ def test_the_stage_pairs_a_perturbed_evaluation_with_the_unperturbed_one_and_tab
         assert b["overall"]["episodes"] == 2 and b["unperturbed"]["episodes"] == 2 and b["drop"]["episodes"] == 2
         assert sorted(b["expert"]["outcomes"]) == ["libero_goal/1/0", "libero_goal/1/1"]
     assert light["expert"]["successes"] == 2                       # the experts solve task 1 (docs/experts.md)
+    assert {f: b["expert"] for f, b in m["families"].items()} == {f: b["expert"] for f, b in experts["families"].items()}
     assert (tmp_path / "evals/robustness/lada/light/episodes.parquet").is_file()
     r = CliRunner().invoke(app, ["tables"])
     assert r.exit_code == 0, r.output + repr(r.exception)
@@ -170,3 +178,25 @@ def test_the_twin_table_has_a_nominal_column_and_follows_table_r():
         assert text.index("### Table R ") < text.index("### Table R2") and tex_path.read_text().count("\\begin{table}") == 2
         (md_path, _) = RR.write_robustness([_summary("lada", 4, 12)], d, ["lada"])
         assert "Table R2" not in md_path.read_text()                 # no twin summary: Table R alone
+
+
+def test_experts_measured_on_other_episodes_are_refused_naming_the_file(tmp_path):
+    from pipeline.stages.robustness import parse_families, read_experts
+
+    fams = parse_families({"swap": {"pro": "swap"}, "light": {"perturb": "light:0.5"}})
+    block = {"episodes": 2, "successes": 2, "success_rate": 1.0, "ci95": [0.34, 1.0],
+             "outcomes": {"libero_goal/1/0": 1, "libero_goal/1/1": 1}}
+    doc = {"suites": ["libero_goal"], "tasks": {"libero_goal": [1]}, "trials_per_task": 2,
+           "families": {n: {"spec": dict(f), "suites": [], "expert": block} for n, f in fams.items()}}
+    path = tmp_path / "experts_robustness.json"
+    with pytest.raises(ValueError, match="experts not found: .*experts_robustness.json"):
+        read_experts(path, fams, ["libero_goal"], {"libero_goal": [1]}, 2)
+    path.write_text(json.dumps(doc))
+    assert read_experts(path, fams, ["libero_goal"], {"libero_goal": [1]}, 2) == {"swap": block, "light": block}
+    with pytest.raises(ValueError, match=r"experts_robustness.json: trials_per_task 2, but params give 3"):
+        read_experts(path, fams, ["libero_goal"], {"libero_goal": [1]}, 3)
+    with pytest.raises(ValueError, match=r"experts_robustness.json: tasks"):
+        read_experts(path, fams, ["libero_goal"], {"libero_goal": [0, 1]}, 2)
+    other = parse_families({"swap": {"pro": "swap"}, "light": {"perturb": "light:0.8"}})
+    with pytest.raises(ValueError, match=r"family light .* not measured"):
+        read_experts(path, other, ["libero_goal"], {"libero_goal": [1]}, 2)

@@ -117,29 +117,47 @@ def _expert_block(suites: list[str], task_ids: Mapping[str, list[int]], inits: l
             "outcomes": dict(sorted(outcomes.items()))}
 
 
+def family_tasks(family: Mapping[str, str], suites: list[str], task_ids: Mapping[str, list[int]]) -> list:
+    """The TaskSpecs a family evaluates: Table 1's task ids (keyed by base suite) in its suites."""
+    from lada.sim.base import get_suite
+
+    return [t for s, b in zip(family_suites(family, suites), suites) for t in get_suite(s) if t.task_id in task_ids[b]]
+
+
+def family_inits(tasks: list, trials: int | None) -> list[int]:
+    """Init states 0..trials-1, or every init state all of ``tasks`` have (trials null)."""
+    return list(range(int(trials))) if trials else list(range(min(t.num_inits for t in tasks)))
+
+
+def family_experts(family: Mapping[str, str], suites: list[str], task_ids: Mapping[str, list[int]],
+                    inits: list[int], workers: int) -> dict[str, Any]:
+    """The scripted experts on a family's episodes, keyed by base suite: a visual family leaves the
+    physics alone (tests/test_perturb.py), so its experts run the base scenes; a LIBERO-PRO family
+    runs its own suites."""
+    return _expert_block(suites if "perturb" in family else family_suites(family, suites), task_ids, inits,
+                         workers, suites)
+
+
 def measure_families(families: Mapping[str, Mapping[str, str]], suites: list[str], task_ids: Mapping[str, list[int]],
                      section: Mapping[str, Any], ckpt: Any, out: Path, run: Any, trials: int | None, workers: int,
                      params: dict[str, Any], reference: Mapping[str, int], ref_name: str,
-                     base: Callable[[str], str]) -> dict[str, Any]:
+                     base: Callable[[str], str], experts: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Each family in turn: the checkpoint on its suites (``out/<family>/episodes.parquet``), its
     pairing with ``reference`` (``base`` maps a perturbed episode key to its unperturbed one) and
-    the experts on the same perturbed episodes -> {family: block}."""
-    from lada.sim.base import get_suite
+    the experts on the same perturbed episodes -> {family: block}. ``experts``: {family: expert
+    block} already measured (``lada experts_robustness``, shared by every variant); else they run here."""
     from pipeline.stages.evaluate import run_evaluations
 
-    inits = list(range(int(trials))) if trials else None
     blocks: dict[str, Any] = {}
     for name, fam in families.items():
         chosen = family_suites(fam, suites)
-        tasks = [t for s, b in zip(chosen, suites) for t in get_suite(s) if t.task_id in task_ids[b]]
+        tasks = family_tasks(fam, suites, task_ids)
         fam_section = dict(section)
         if "perturb" in fam:
             fam_section["protocol"] = {**dict(section.get("protocol") or {}), "perturb": [fam["perturb"]]}
         summary = run_evaluations({name: (ckpt, tasks, out / name)}, fam_section, run, trials, workers, params)[name]
-        # visual families leave the physics alone (tests/test_perturb.py), so their experts run the base scenes
-        expert_suites = suites if "perturb" in fam else chosen
-        expert = _expert_block(expert_suites, task_ids, inits or list(range(min(t.num_inits for t in tasks))),
-                               workers, suites)
+        expert = (experts[name] if experts is not None else
+                  family_experts(fam, suites, task_ids, family_inits(tasks, trials), workers))
         blocks[name] = {"spec": dict(fam), "suites": chosen, "overall": summary["overall"],
                         "per_suite": summary["per_suite"], "episodes": summary["episodes"],
                         **paired_block(summary["episodes"], reference, f"{name} ({ref_name})", base),
@@ -150,11 +168,86 @@ def measure_families(families: Mapping[str, Mapping[str, str]], suites: list[str
     return blocks
 
 
+EXPERTS_JSON = Path("reports/metrics/experts_robustness.json")
+
+
+def _robustness_setup(params: Mapping[str, Any]) -> tuple[dict[str, dict[str, str]], list[str], dict[str, list[int]],
+                                                          int | None, dict[str, Any]]:
+    """params ``robustness`` and ``eval.libero`` -> (families, suites, task ids, trials, section),
+    checked; BadParameter names the key."""
+    from lada.sim.base import get_suite
+
+    r = dict(params.get("robustness") or {})
+    section = dict((params.get("eval") or {}).get("libero") or {})
+    try:
+        families = parse_families(r.get("families"))
+    except ValueError as e:
+        raise typer.BadParameter(str(e)) from None
+    suites = list(section.get("suites") or [])
+    tasks_param = section.get("tasks")              # {suite: [ids]}, or null: every task (the paper's)
+    task_ids = ({s: [t.task_id for t in get_suite(s)] for s in suites} if tasks_param is None
+                else {s: list(v) for s, v in dict(tasks_param).items()})
+    if not suites or not all(s in task_ids for s in suites):
+        raise typer.BadParameter("params eval.libero.suites and eval.libero.tasks must name Table 1's tasks "
+                                 "(one list of task ids per suite, or null for all)")
+    return families, suites, task_ids, r.get("trials"), section
+
+
+def read_experts(path: Path, families: Mapping[str, Mapping[str, str]], suites: list[str],
+                 task_ids: Mapping[str, list[int]], trials: int | None) -> dict[str, Any]:
+    """The expert blocks of ``lada experts_robustness`` for these families, episodes and init
+    states -> {family: block}. ValueError names the file and what differs: experts measured on
+    other episodes would sit beside a row they do not describe."""
+    if not Path(path).is_file():
+        raise ValueError(f"experts not found: {path} (run `lada experts_robustness`, the experts_robustness stage)")
+    m = json.loads(Path(path).read_text())
+    want = {"suites": suites, "tasks": {s: list(task_ids[s]) for s in suites}, "trials_per_task": trials}
+    for key, value in want.items():
+        if m.get(key) != value:
+            raise ValueError(f"{path}: {key} {m.get(key)!r}, but params give {value!r} (rerun `lada experts_robustness`)")
+    got = m.get("families") or {}
+    out = {}
+    for name, fam in families.items():
+        block = got.get(name)
+        if not isinstance(block, Mapping) or block.get("spec") != dict(fam) or "expert" not in block:
+            raise ValueError(f"{path}: family {name} ({dict(fam)}) not measured "
+                             f"(it has {sorted(got)}; rerun `lada experts_robustness`)")
+        out[name] = block["expert"]
+    return out
+
+
+def experts_robustness(
+    out: Path = typer.Option(EXPERTS_JSON, help="the experts' outcomes per family (read by eval_robustness)"),
+) -> None:
+    """The scripted experts on Table R's episodes, once for every variant: each family of params
+    ``robustness`` on Table 1's tasks (``eval.libero``) and init states. Every ``eval_robustness@V``
+    reads them (the experts act on simulator state, so they do not depend on the variant)."""
+    from pipeline import tracking
+    from pipeline.params import load_params
+    from pipeline.stages.evaluate import provenance
+
+    params = load_params()
+    families, suites, task_ids, trials, section = _robustness_setup(params)
+    workers = int(section.get("workers") or 1)
+    with tracking.stage_run("experts_robustness", None, params, keys=["profile", "robustness", "eval.libero"]) as run:
+        blocks = {}
+        for name, fam in families.items():
+            inits = family_inits(family_tasks(fam, suites, task_ids), trials)
+            expert = family_experts(fam, suites, task_ids, inits, workers)
+            blocks[name] = {"spec": dict(fam), "suites": family_suites(fam, suites), "expert": expert}
+            typer.echo(f"{name}: expert {expert['successes']}/{expert['episodes']}")
+        result = {"benchmark": "robustness_experts", **provenance(params), "suites": suites,
+                  "tasks": {s: list(task_ids[s]) for s in suites}, "trials_per_task": trials,
+                  "family_order": list(blocks), "families": blocks}
+        run.log_metrics_json(out, result)
+
+
 def eval_robustness(
     variant: str = typer.Option(..., help="variant whose LIBERO fine-tune (Table 1's) is perturbed"),
     checkpoint: Optional[Path] = typer.Option(None, help="default models/finetune/<variant>-libero/model.pt"),
     unperturbed: Optional[Path] = typer.Option(None, help="its unperturbed evaluation (default "
                                                "reports/metrics/eval_libero@<variant>.json)"),
+    experts: Path = typer.Option(EXPERTS_JSON, help="the experts on the same episodes (`lada experts_robustness`)"),
     out: Path = typer.Option(Path("data/eval/robustness"), help="episode records folder (<out>/<variant>/<family>)"),
     metrics: Optional[Path] = typer.Option(None, help="default reports/metrics/eval_robustness@<variant>.json"),
 ) -> None:
@@ -164,22 +257,7 @@ def eval_robustness(
     from pipeline.stages.evaluate import check_request, provenance
 
     params = load_params()
-    r = dict(params.get("robustness") or {})
-    section = dict((params.get("eval") or {}).get("libero") or {})
-    try:
-        families = parse_families(r.get("families"))
-    except ValueError as e:
-        raise typer.BadParameter(str(e)) from None
-    trials = r.get("trials")
-    from lada.sim.base import get_suite
-
-    suites = list(section.get("suites") or [])
-    tasks_param = section.get("tasks")              # {suite: [ids]}, or null: every task (the paper's)
-    task_ids = ({s: [t.task_id for t in get_suite(s)] for s in suites} if tasks_param is None
-                else {s: list(v) for s, v in dict(tasks_param).items()})
-    if not suites or not all(s in task_ids for s in suites):
-        raise typer.BadParameter("params eval.libero.suites and eval.libero.tasks must name Table 1's tasks "
-                                 "(one list of task ids per suite, or null for all)")
+    families, suites, task_ids, trials, section = _robustness_setup(params)
     ckpt = checkpoint or Path("models/finetune") / f"{variant}-libero" / "model.pt"
     ref_path = unperturbed or Path("reports/metrics") / f"eval_libero@{variant}.json"
     if not ref_path.is_file():
@@ -191,11 +269,15 @@ def eval_robustness(
     for fam in families.values():
         pro_ids = {f"{s}_{fam['pro']}": task_ids[s] for s in suites} if "pro" in fam else task_ids
         check_request("libero", variant, family_suites(fam, suites), pro_ids, trials, workers, params, None)
+    try:
+        expert_blocks = read_experts(experts, families, suites, task_ids, trials)
+    except ValueError as e:
+        raise typer.BadParameter(str(e)) from None
     with tracking.stage_run("eval_robustness", variant, params, keys=["profile", "robustness"]) as run:
         blocks = measure_families(families, suites, task_ids, section, ckpt, out / variant, run, trials, workers,
-                                  params, reference, str(ref_path), base_key)
+                                  params, reference, str(ref_path), base_key, expert_blocks)
         result = {"benchmark": "robustness", "variant": variant, "checkpoint": str(ckpt), **provenance(params),
-                  "unperturbed_source": str(ref_path), "suites": suites, "tasks": task_ids,
+                  "unperturbed_source": str(ref_path), "experts_source": str(experts), "suites": suites, "tasks": task_ids,
                   "trials_per_task": trials, "family_order": list(blocks), "families": blocks}
         run.log_metrics_json(metrics or Path("reports/metrics") / f"eval_robustness@{variant}.json", result)
 
@@ -241,4 +323,4 @@ def eval_twin(
         run.log_metrics_json(metrics or Path("reports/metrics") / f"eval_twin@{variant}.json", result)
 
 
-COMMANDS = {"eval_robustness": eval_robustness, "eval_twin": eval_twin}
+COMMANDS = {"experts_robustness": experts_robustness, "eval_robustness": eval_robustness, "eval_twin": eval_twin}
