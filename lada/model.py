@@ -125,8 +125,9 @@ class LadaModel(nn.Module):
         self.clip = clip
         # A convolutional image tower (the default profile's ModifiedResNet) runs in NHWC: on this
         # CPU oneDNN's convolutions are faster in it (a pretraining step 1.24x, fine-tuning 1.03x at
-        # one thread, benchmarks/train.py --step-options) and give the same numbers bit for bit
-        # (tests/test_model.py). A ViT keeps NCHW: its one convolution is the patch embedding.
+        # one thread, benchmarks/train.py --step-options). Short runs give the NCHW numbers bit for
+        # bit (tests/test_model.py), but a full pretraining did not (docs/measurements.md), so
+        # results moved with it. A ViT keeps NCHW: its one convolution is the patch embedding.
         from open_clip.modified_resnet import ModifiedResNet
 
         self._channels_last = isinstance(clip.visual, ModifiedResNet)
