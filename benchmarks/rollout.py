@@ -127,7 +127,7 @@ class FreshLadaPolicy:
     """Picklable factory of a LaDA policy without a checkpoint: the profile's tiny model at a fixed
     random init (torch seed 0, the same in every worker) and a normaliser of fixed statistics."""
 
-    def __init__(self, chunk: int = 8, clip_model: str = "lada-tiny-rn") -> None:
+    def __init__(self, chunk: int = 8, clip_model: str | None = None) -> None:
         self.chunk, self.clip_model = chunk, clip_model
 
     def identity(self) -> str:
@@ -140,8 +140,8 @@ class FreshLadaPolicy:
         from lada.primitives import PrimitiveSpec
         from lada.train.normalize import ActionNormalizer, compute_stats
         torch.manual_seed(0)
-        model = LadaModel(ModelConfig(clip_model=self.clip_model, chunk=self.chunk, pretrained=None),
-                          PrimitiveSpec.from_params({})).eval()
+        name = {"clip_model": self.clip_model} if self.clip_model else {}      # else ModelConfig's default
+        model = LadaModel(ModelConfig(chunk=self.chunk, pretrained=None, **name), PrimitiveSpec.from_params({})).eval()
         acts = np.random.default_rng(0).normal(0, [0.01] * 3 + [0.05] * 3 + [0.5], (256, 7))
         acts[:, 6] = acts[:, 6] > 0
         return LadaPolicy(model, ActionNormalizer(compute_stats(acts.astype(np.float32)), "q01_q99"), 1.0)
@@ -179,36 +179,26 @@ class TimedFactory:
         return policy
 
 
-def profile_render(path: str = "params.yaml") -> dict:
-    """The default profile's LIBERO evaluation frames: params ``render`` (meshes, reflections,
-    multisample) at ``render.image_size.libero``."""
-    import yaml
-
-    render = dict(yaml.safe_load(Path(path).read_text()).get("render") or {})
-    size = (render.pop("image_size", None) or {}).get("libero", 128)
-    return {**render, "image_size": int(size)}
-
-
-def profile_clip_model(path: str = "params.yaml") -> str:
-    import yaml
-
-    return str((yaml.safe_load(Path(path).read_text()).get("model") or {}).get("clip_model", "lada-tiny-rn"))
-
-
 def batched(args) -> dict[str, float]:
     """W workers x E envs (batched queries) vs W workers x 1 env, a LaDA policy, the same episodes
     in alternating rounds. In-process (W = 0) it also measures the policy's share p of the one-env
     rollout, which bounds what batching can gain: 1 / (1 - p + p / E), if a batch of E queries cost
     no more than one."""
+    from lada.model import ModelConfig
     from lada.policy import PolicyFactory
     from lada.sim.base import get_suite
     from lada.sim.rollout import evaluate, read_records
+    from pipeline.params import image_size, load_params, render_options
 
     tasks = get_suite("libero_object")[: args.tasks]
-    over = {**profile_render(), "max_steps": args.batch_max_steps}
+    # the evaluation stage's frames: params render options and the benchmark's image size
+    params = load_params()
+    size = image_size(params, tasks[0].suite)
+    over = {**render_options(params), **({"image_size": size} if size else {}), "max_steps": args.batch_max_steps}
     if not args.checkpoint:
         over["action_chunk"] = 8
-    base = PolicyFactory(args.checkpoint) if args.checkpoint else FreshLadaPolicy(8, args.clip_model or profile_clip_model())
+    base = (PolicyFactory(args.checkpoint) if args.checkpoint else
+            FreshLadaPolicy(8, args.clip_model or ModelConfig.from_params(params.get("model")).clip_model))
     inits = list(range(args.batch_episodes // len(tasks)))
     n = len(inits) * len(tasks)
     seconds = {1: 0.0, args.envs: 0.0}
@@ -234,7 +224,6 @@ def batched(args) -> dict[str, float]:
                 queries[e] += factory.queries
                 rec = sorted((x["task_id"], x["init_index"], x["success"], x["steps"]) for x in read_records(out))
                 assert outcomes.setdefault(e, rec) == rec, f"E={e}: outcomes changed between rounds"
-                outcomes[e] = rec
     E = args.envs
     res: dict[str, float] = {f"episodes_per_s_{args.workers}w_x_{e}env": args.batch_rounds * n / s for e, s in seconds.items()}
     res["batched_vs_one_env_per_worker"] = seconds[1] / seconds[E]
