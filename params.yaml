@@ -57,7 +57,6 @@ demos:                           # `lada demos` per corpus: scripted experts, re
     Threading_D0: {tasks: "0", per_task: 4}
     ThreePieceAssembly_D0: {tasks: "0", per_task: 2}
     ThreePieceAssembly_D1: {tasks: "0", per_task: 2}
-    CubeInBox: {tasks: "0", per_task: 40}          # the real-robot twin (eval_twin; paper: 100 human demos)
 
 datasets:                        # `lada ingest` per dataset: a TFDS/RLDS version dir + its registry entry
   libero_spatial: {source: data/demos/libero_spatial/libero_spatial/1.0.0, entry: libero_sim}
@@ -74,7 +73,6 @@ datasets:                        # `lada ingest` per dataset: a TFDS/RLDS versio
   Threading_D0: {source: data/demos/Threading_D0/Threading_D0/1.0.0, entry: mimicgen_sim}
   ThreePieceAssembly_D0: {source: data/demos/ThreePieceAssembly_D0/ThreePieceAssembly_D0/1.0.0, entry: mimicgen_sim}
   ThreePieceAssembly_D1: {source: data/demos/ThreePieceAssembly_D1/ThreePieceAssembly_D1/1.0.0, entry: mimicgen_sim}
-  CubeInBox: {source: data/demos/CubeInBox/CubeInBox/1.0.0, entry: mimicgen_sim}
 
 ingest:                          # `lada ingest` (lada.data.ingest.IngestConfig)
   image_size: null               # null keeps the source frames' size and bytes
@@ -230,7 +228,10 @@ robustness:                      # eval_robustness@<variant> (docs/robustness.md
     light: {perturb: "light:0.5"}   # every light scaled by a factor in [0.5, 1.5] (its "lighting")
 
 twin:                            # eval_twin@<variant> (docs/robustness.md): the paper's real-robot task
-  suite: CubeInBox               # (§4.4: cube into a box, one static camera) simulated; Table R2
+  suite: CubeInBox               # (§4.4: cube into a box, one static camera) simulated; Table R2.
+                                 # Not in this profile's DAG (twin_variants: []): its chain took ~1000
+                                 # stage seconds, which issue 19's 90-minute ceiling cannot spare.
+                                 # `lada repro --profile twin` (params/twin.yaml) adds it; the paper runs it
   trials: 20                     # init states 0-19: 20 episodes a cell, each family paired by init index
   protocol: {max_steps: 300}     # its demonstrations' horizon (the expert needs 100-151 steps); MimicGen's 500
   families:                      # the paper's four variations, with MimicGen's protocol otherwise
@@ -257,6 +258,6 @@ finetune_runs:                   # finetune@<variant>-<benchmark>: every variant
   lada-mimicgen: {variant: lada, benchmark: mimicgen}
   no_scl-mimicgen: {variant: no_scl, benchmark: mimicgen}
   clip_rt-mimicgen: {variant: clip_rt, benchmark: mimicgen}
-  lada-twin: {variant: lada, benchmark: twin}               # twin_variants on the real-robot twin
 study_variants: [lada, clip_rt]  # compared in the generalization and multi-task studies
-twin_variants: [lada]            # eval_twin@<v>: the paper's real-robot experiment runs LaDA alone
+twin_variants: []                # eval_twin@<v>: none here (see twin above); params/twin.yaml and the
+                                 # paper profile: [lada], as the paper's robot ran LaDA alone

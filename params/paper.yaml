@@ -29,7 +29,7 @@ demos:                           # scripted-expert demonstrations: MimicGen only
     Threading_D0: {per_task: 1000}
     ThreePieceAssembly_D0: {per_task: 1000}
     ThreePieceAssembly_D1: {per_task: 1000}
-    CubeInBox: {per_task: 100}   # the paper's real robot: 100 human demonstrations
+    +CubeInBox: {tasks: "0", per_task: 100}   # the paper's real robot: 100 human demonstrations
 datasets:                        # LIBERO from OpenVLA's no-noops RLDS; pretraining from four OXE datasets,
   ~libero_spatial:               # those whose action conventions lada/data/oxe_registry.yaml converts
   ~libero_object:                # without guessing (it says why the others are left out)
@@ -46,6 +46,7 @@ datasets:                        # LIBERO from OpenVLA's no-noops RLDS; pretrain
   +libero_object_no_noops: {source: /data/oxe/libero_object_no_noops/1.0.0, entry: libero_object_no_noops}
   +libero_goal_no_noops: {source: /data/oxe/libero_goal_no_noops/1.0.0, entry: libero_goal_no_noops}
   +libero_10_no_noops: {source: /data/oxe/libero_10_no_noops/1.0.0, entry: libero_10_no_noops}
+  +CubeInBox: {source: data/demos/CubeInBox/CubeInBox/1.0.0, entry: mimicgen_sim}   # the twin's (params/twin.yaml)
 ingest: {image_size: 224}        # frames resized to CLIP's 224² input at ingest
 pretrain:
   ~threads:                      # the code's default (lada.train.config: 1 CPU thread a process)
@@ -148,3 +149,5 @@ embeddings:
 mimicgen_variants: [lada, no_scl, no_aw, clip_rt]   # Table 2: every variant on MimicGen
 finetune_runs:
   +no_aw-mimicgen: {variant: no_aw, benchmark: mimicgen}
+  +lada-twin: {variant: lada, benchmark: twin}   # the real-robot twin, as params/twin.yaml adds it
+twin_variants: [lada]                              # the paper's robot ran LaDA alone

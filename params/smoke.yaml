@@ -9,7 +9,7 @@ demos:
   corpora:                       # two corpora feed every stage: one LIBERO suite, one MimicGen variant
     libero_goal: {per_task: 2}   # task 1 (Table 1's) and 2, 5 (the generalization study's instructions)
     Stack_D0: {per_task: 2}      # Table 2 and the multi-task study
-    CubeInBox: {per_task: 2}     # the real-robot twin (Table R2)
+    +CubeInBox: {tasks: "0", per_task: 2}   # the real-robot twin (Table R2; params/twin.yaml)
     ~libero_spatial:
     ~libero_object:
     ~libero_10:
@@ -24,7 +24,8 @@ demos:
     ~ThreePieceAssembly_D1:
 datasets: {~libero_spatial: , ~libero_object: , ~libero_10: , ~libero_90: , ~Coffee_D0: , ~Coffee_D1: ,
            ~Stack_D1: , ~StackThree_D0: , ~StackThree_D1: , ~Threading_D0: , ~ThreePieceAssembly_D0: ,
-           ~ThreePieceAssembly_D1: }
+           ~ThreePieceAssembly_D1: ,
+           +CubeInBox: {source: data/demos/CubeInBox/CubeInBox/1.0.0, entry: mimicgen_sim}}
 pretrain:
   sources:                       # both corpora (so LIBERO-Goal's held-out instructions too)
     +libero_goal: data/labelled/libero_goal
@@ -87,5 +88,7 @@ multitask:
   tasks: {~StackThree: , ~Threading: }
 variants: [lada, clip_rt]        # the method and the baseline on LIBERO (Table 3's ablation rows: not measured)
 mimicgen_variants: [lada]        # Table 2 and the multi-task study's multi-task model: LaDA's
-finetune_runs: {~no_scl-libero: , ~no_aw-libero: , ~no_scl-mimicgen: , ~clip_rt-mimicgen: }
+finetune_runs: {~no_scl-libero: , ~no_aw-libero: , ~no_scl-mimicgen: , ~clip_rt-mimicgen: ,
+                +lada-twin: {variant: lada, benchmark: twin}}
+twin_variants: [lada]            # every kind of stage runs here, the twin's too (params/twin.yaml)
 study_variants: [lada]           # the two studies' stages for LaDA (their CLIP-RT* bars: not measured)

@@ -17,9 +17,34 @@ if ! "$ldconfig" -p 2>/dev/null | grep -q libEGL.so.1 && command -v apt-get >/de
   apt-get update -qq && apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null
 fi
 [ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
+# uv installs the same pins as pip from the same indexes in well under a minute where pip takes
+# ~5 (it unpacks wheels in parallel; issue 19 counts set-up in make repro's time). It does not read
+# pip's configuration, so pip's indexes, find-links, constraint files and CA bundle are handed to
+# it. Where uv cannot be installed or fails, pip does the same step.
+uv=()
+if "$VENV/bin/pip" install -q -c requirements/constraints.txt uv >/dev/null 2>&1; then
+  uv=("$VENV/bin/uv" pip install -q --python "$VENV/bin/python" --index-strategy unsafe-best-match)
+  while IFS= read -r line; do                  # pip config list: scope.key='value', one a line
+    key=${line%%=*}; key=${key##*.}; val=${line#*=}; val=${val#\'}; val=${val%\'}
+    for v in $val; do
+      case "$key" in
+        index-url) uv+=(--index-url "$v") ;;
+        extra-index-url) uv+=(--extra-index-url "$v") ;;
+        find-links) uv+=(--find-links "$v") ;;
+        constraint) uv+=(-c "$v") ;;
+        cert) export SSL_CERT_FILE="$v" ;;
+      esac
+    done
+  done < <("$VENV/bin/pip" config list 2>/dev/null)
+fi
+install() {
+  if [ ${#uv[@]} -gt 0 ] && "${uv[@]}" "$@"; then return; fi
+  [ ${#uv[@]} -eq 0 ] || echo "setup: uv failed (above); pip installs instead" >&2
+  "$VENV/bin/pip" install -q "$@"
+}
 # torch and torchvision first, pinned, so nothing else can pull a second build of either.
-"$VENV/bin/pip" install -q -c requirements/constraints.txt torch torchvision
-"$VENV/bin/pip" install -q -c requirements/constraints.txt -e ".[test]"
+install -c requirements/constraints.txt torch torchvision
+install -c requirements/constraints.txt -e ".[test]"
 "$VENV/bin/pip" check
 "$VENV/bin/dvc" config --global core.analytics false >/dev/null 2>&1 || true
 echo "$want" > "$stamp"

@@ -243,7 +243,7 @@ def test_real_dvc_yaml_defines_every_stage_of_the_default_ablation_sweep():
     assert "eval_mimicgen@no_aw" in stage_names(["no_aw"], ["mimicgen"]) and "eval_mimicgen@no_aw" not in stages
 
 
-@pytest.mark.parametrize("overlay", [None, "params/paper.yaml", "params/smoke.yaml"])
+@pytest.mark.parametrize("overlay", [None, "params/paper.yaml", "params/smoke.yaml", "params/twin.yaml"])
 def test_every_profile_fine_tunes_exactly_the_pairs_it_evaluates(overlay):
     """finetune@<v>-<b> (a foreach over params finetune_runs: a matrix of variants x benchmarks would
     add pairs no evaluation reads, e.g. no_aw on MimicGen) exists exactly for the pairs the eval
@@ -319,9 +319,10 @@ def _code_closure(root: Path, entries: list[str]) -> set[str]:
 def test_every_stage_depends_on_the_code_it_runs():
     """A change to any module a stage's command imports must re-run that stage (FinetuneDataset in
     lada/data/frames.py once fed every training stage without being a dep of one)."""
-    from pipeline.params import load_params
+    from pipeline.params import load_params, load_profile
     root = Path(__file__).resolve().parents[1]
     stages = load_stages(root / "dvc.yaml", load_params(root / "params.yaml"))
+    stages |= load_stages(root / "dvc.yaml", load_profile("twin", root))   # eval_twin: the twin overlay's
     assert {n.split("@")[0] for n in stages} == set(STAGE_CODE)
     closures = {group: _code_closure(root, entries) for group, entries in STAGE_CODE.items()}
     missing = {}

@@ -126,7 +126,7 @@ def test_what_set_param_cannot_say_is_an_error_not_a_silent_change(tmp_path):
         P.check_overrides_with_dvc(tmp_path / "params.yaml", ["x=2"], {})
 
 
-@pytest.mark.parametrize("profile", ["paper", "smoke"])
+@pytest.mark.parametrize("profile", ["paper", "smoke", "twin"])
 def test_each_profile_is_what_dvc_exp_run_writes_into_params_yaml(profile, tmp_path):
     """The profile's overrides, applied by DVC's own --set-param code to the real params.yaml,
     give exactly params.yaml + overlay, read back by the stages' YAML reader."""
@@ -137,7 +137,20 @@ def test_each_profile_is_what_dvc_exp_run_writes_into_params_yaml(profile, tmp_p
     P.check_overrides_with_dvc(ROOT / "params.yaml", ov, target)
 
 
-# ---------------------------------------------------------------- the two profiles
+# ---------------------------------------------------------------- the profiles
+
+def test_the_twin_chain_is_the_twin_overlays_alone():
+    """The default DAG leaves Table R2's chain out (issue 19's time budget); params/twin.yaml adds
+    exactly that chain: its demonstrations, dataset, fine-tune and eval_twin@lada, nothing else."""
+    from pipeline.dvcfile import load_stages
+    base, twin = P.read_yaml(ROOT / "params.yaml"), P.load_profile("twin", ROOT)
+    assert base["twin_variants"] == [] and "CubeInBox" not in base["demos"]["corpora"]
+    default, with_twin = load_stages(ROOT / "dvc.yaml", base), load_stages(ROOT / "dvc.yaml", twin)
+    assert not any("twin" in n or "CubeInBox" in n for n in default)
+    added = set(with_twin) - set(default)
+    assert {"demos@CubeInBox", "finetune@lada-twin", "eval_twin@lada"} <= added
+    assert all("CubeInBox" in n or "twin" in n for n in added) and set(default) <= set(with_twin)
+
 
 def test_the_paper_profile_is_the_paper_scale():
     """Key facts of params.yaml + params/paper.yaml (the overlay replaced a full copy; at the
@@ -152,6 +165,7 @@ def test_the_paper_profile_is_the_paper_scale():
     assert not any(k.startswith("libero") and not k.endswith("_no_noops") for k in p["datasets"])
     assert set(p["demos"]["corpora"]) == set(p["finetune"]["benchmarks"]["mimicgen"]["sources"]) | {"CubeInBox"}
     assert p["demos"]["corpora"]["CubeInBox"]["per_task"] == 100 and p["twin"]["trials"] == 50   # §4.4's 100 demos
+    assert p["twin_variants"] == ["lada"] and p["finetune_runs"]["lada-twin"] == {"variant": "lada", "benchmark": "twin"}
     mimicgen = {k: c for k, c in p["demos"]["corpora"].items() if k != "CubeInBox"}
     assert len(mimicgen) == 9 and {c["per_task"] for c in mimicgen.values()} == {1000}
     assert "soft_weights" not in p["pretrain"] and "threads" not in p["pretrain"] and "threads" not in p["finetune"]
@@ -212,7 +226,9 @@ def _check_profile(p: dict) -> None:
         except typer.Exit as e:                                         # check_request's one-line exit 2
             raise AssertionError(f"eval.{bench} is not a valid request (exit {e.exit_code})") from None
     labelled = {f"data/labelled/{d}" for d in p["datasets"]}
-    runs = [p["pretrain"], *p["finetune"]["benchmarks"].values()]
+    used = {r["benchmark"] for r in p["finetune_runs"].values()}           # a benchmark no run fine-tunes
+    used |= {b for b in p["finetune"]["benchmarks"] if b.startswith(("goal_r", "single_"))}   # finetune_study's
+    runs = [p["pretrain"], *(b for k, b in p["finetune"]["benchmarks"].items() if k in used)]   # (the default's twin) reads nothing
     assert {s for r in runs for s in r["sources"].values()} <= labelled
     for name, d in p["datasets"].items():
         if d["source"].startswith("data/demos/"):
