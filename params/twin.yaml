@@ -3,7 +3,9 @@
 # leaves this chain out to fit issue 19's time budget (~1000 stage seconds in the 1e9ef89 run:
 # demos@CubeInBox 111, finetune@lada-twin 238, eval_twin@lada 655). Run it with
 #   lada repro --profile twin
-# Overlay rules: docs/profiles.md.
+# It re-runs the whole study, not only this chain: the profile value below is a param of every
+# evaluation stage, and CubeInBox's frames feed `label`, whose data/labelled every training stage
+# depends on (docs/robustness.md). Overlay rules: docs/profiles.md.
 profile: default (small-scale) + twin
 demos:
   corpora:
