@@ -226,9 +226,16 @@ def _check_profile(p: dict) -> None:
         except typer.Exit as e:                                         # check_request's one-line exit 2
             raise AssertionError(f"eval.{bench} is not a valid request (exit {e.exit_code})") from None
     labelled = {f"data/labelled/{d}" for d in p["datasets"]}
-    used = {r["benchmark"] for r in p["finetune_runs"].values()}           # a benchmark no run fine-tunes
-    used |= {b for b in p["finetune"]["benchmarks"] if b.startswith(("goal_r", "single_"))}   # finetune_study's
-    runs = [p["pretrain"], *(b for k, b in p["finetune"]["benchmarks"].items() if k in used)]   # (the default's twin) reads nothing
+    # the benchmarks the DAG's `lada finetune` commands name (the default's twin: none of them)
+    import shlex
+    from pipeline.dvcfile import load_stages
+    used = set()
+    for st in load_stages(ROOT / "dvc.yaml", p).values():
+        for argv in (shlex.split(c) for c in st.cmds):
+            if argv[:2] == ["lada", "finetune"]:
+                used |= set(argv[argv.index("--benchmark") + 1].split(","))
+    assert used <= set(p["finetune"]["benchmarks"]), used - set(p["finetune"]["benchmarks"])
+    runs = [p["pretrain"], *(b for k, b in p["finetune"]["benchmarks"].items() if k in used)]
     assert {s for r in runs for s in r["sources"].values()} <= labelled
     for name, d in p["datasets"].items():
         if d["source"].startswith("data/demos/"):
