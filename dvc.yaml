@@ -24,6 +24,7 @@ stages:
         - lada/sim/perturb.py
         - lada/sim/render.py
         - lada/sim/scene_env.py
+        - lada/sim/substep.py
         - lada/data/rlds.py
         - lada/data/rlds_features.py
         - lada/data/tfrecord_io.py

@@ -205,12 +205,15 @@ eval:                            # protocols of DESIGN.md; fewer tasks and trial
                                  # (the tiny policy is ~7 % of a rollout: bound 1.06x) and, with a trained
                                  # model, other steps in 8 of 16 episodes (batched rows differ in float
                                  # rounding; python benchmarks/rollout.py --only batched [--checkpoint])
+    envs_per_worker_by_variant: {clip_rt: 4}   # CLIP-RT* is queried (and renders) every step: 4 envs
+                                 # 1.10x the episodes/s (bound 1.17x), the same outcomes in 16 of 16
     videos_per_task: 1
   mimicgen:
     suites: [Stack_D0, StackThree_D0, Threading_D0]   # the multi-task study's three (paper: all nine)
     trials: 7                    # saved init states per variant: 21 episodes a model (paper: 50 each)
     workers: 1
     envs_per_worker: 1           # as eval.libero
+    envs_per_worker_by_variant: {clip_rt: 4}
     videos_per_task: 0
 
 generalization:                  # LIBERO-Goal (paper §4.3); the held-out instruction lists are frozen here

@@ -4,7 +4,8 @@
 2. render on query with K=8 vs rendering every step (target >= 4x), beside the bound that a step's and a
    frame's cost put on it
 3. our control step vs robosuite's ``env.step`` (the same simulation, bit for bit; no target), beside
-   our previous control step, in ms a step; ``--only step`` measures this alone, on LIBERO and MimicGen
+   our two previous control steps, in ms a step; ``--only step`` measures this alone, on LIBERO and
+   MimicGen
 4. 2 workers vs 1, episodes per second including worker start-up (target >= 1.7x; needs 2 idle cores),
    with the evaluator's default thread split and with one thread per worker
 5. batched evaluation: a LaDA policy (the default tiny model; a fixed random init, or --checkpoint)
@@ -50,17 +51,19 @@ def bare_loop(env, task, episodes: int, max_steps: int, render_every: int) -> tu
 
 
 def step_timings(env, task, rounds: int, steps: int) -> dict[str, float]:
-    """robosuite's own ``env.step``, our previous control step (``_step_raw(two_phase=False)``: one
-    forward fewer than robosuite's per substep) and ours (``mj_step1``/``mj_step2`` around the
-    controller), each ``_step_raw`` followed by ``success()`` as ``env.step`` has it. Each round
-    replays one expert episode's actions from one init state under all three (their order rotated
-    round by round: this machine drifts), and asserts their states identical -> ms a control step
-    of each and the ratios."""
+    """robosuite's own ``env.step``, our first control step (``_step_raw(two_phase=False)``: one
+    forward fewer than robosuite's per substep), the second (``mj_step1``/``mj_step2`` around
+    robosuite's controller: ``fast_substeps=False``) and ours (the same with the later substeps'
+    control through ``lada.sim.substep``), each ``_step_raw`` followed by ``success()`` as
+    ``env.step`` has it. Each round replays one expert episode's actions from one init state under
+    all four (their order rotated round by round: this machine drifts), and asserts their states
+    and controls identical -> ms a control step of each and the ratios."""
     from lada.sim.base import make_expert
 
     expert = make_expert(task)
     variants = {"robosuite": env.raw.step,
                 "previous": lambda a: (env._step_raw(a, two_phase=False), env.success()),
+                "split": lambda a: (env._step_raw(a, fast_substeps=False), env.success()),
                 "ours": lambda a: (env._step_raw(a), env.success())}
     t = dict.fromkeys(variants, 0.0)
     for r in range(rounds):
@@ -71,7 +74,7 @@ def step_timings(env, task, rounds: int, steps: int) -> dict[str, float]:
             actions.append(np.asarray(expert.act(env), dtype=np.float64))
             env.step(actions[-1])
         states = {}
-        order = list(variants)[r % 3:] + list(variants)[:r % 3]
+        order = list(variants)[r % len(variants):] + list(variants)[:r % len(variants)]
         for which in order:
             step = variants[which]
             env.reset(r)
@@ -80,13 +83,14 @@ def step_timings(env, task, rounds: int, steps: int) -> dict[str, float]:
                 t0 = time.perf_counter()
                 step(a)
                 t[which] += time.perf_counter() - t0
-                states[which].append(env.get_state())
-        for which in ("previous", "ours"):
+                states[which].append(np.concatenate([env.get_state(), env.sim.data.ctrl]))
+        for which in ("previous", "split", "ours"):
             assert np.array_equal(states[which], states["robosuite"]), f"{task.suite}: {which} != robosuite"
     res = {f"{which}_step_ms": 1e3 * v / (rounds * steps) for which, v in t.items()}
     res["step_speedup"] = t["robosuite"] / t["ours"]              # our control step vs robosuite's env.step
     res["previous_step_speedup"] = t["robosuite"] / t["previous"]
     res["ours_vs_previous"] = t["previous"] / t["ours"]
+    res["ours_vs_split"] = t["split"] / t["ours"]                # the substep control alone
     return res
 
 

@@ -122,12 +122,14 @@ finetune:
 eval:                            # the paper's protocol: every task, 50 trials each
   libero:
     ~envs_per_worker:            # one env a worker (the code's default)
+    ~envs_per_worker_by_variant:
     tasks: null                  # null: all 10 tasks of each suite
     trials: 50
     workers: 16
     videos_per_task: 2
   mimicgen:
     ~envs_per_worker:
+    ~envs_per_worker_by_variant:
     suites: [Coffee_D0, Coffee_D1, Stack_D0, Stack_D1, StackThree_D0, StackThree_D1, Threading_D0,
              ThreePieceAssembly_D0, ThreePieceAssembly_D1]
     trials: 50

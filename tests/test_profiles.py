@@ -179,8 +179,30 @@ def test_the_paper_profile_is_the_paper_scale():
     assert p["eval"]["libero"]["tasks"] is None and "tasks" in p["eval"]["libero"]        # null: every task
     assert p["eval"]["libero"]["trials"] == p["eval"]["mimicgen"]["trials"] == p["generalization"]["trials"] == 50
     assert "envs_per_worker" not in p["eval"]["libero"] and len(p["eval"]["mimicgen"]["suites"]) == 9
+    assert not any("envs_per_worker_by_variant" in p["eval"][b] for b in ("libero", "mimicgen"))
     assert p["generalization"]["ratios"] == [0, 20, 50, 100]
     assert p["mimicgen_variants"] == p["variants"] == ["lada", "no_scl", "no_aw", "clip_rt"]
+
+
+def test_every_evaluation_stage_batches_the_variants_the_params_name(monkeypatch, tmp_path):
+    """eval.<benchmark>.envs_per_worker_by_variant gives a variant its own envs per worker, in
+    every stage that rolls out (they all take their section from eval_section); a bad value is a
+    clear error naming the key."""
+    import typer
+
+    from pipeline.stages.evaluate import eval_section
+    from pipeline.stages.robustness import _robustness_setup
+
+    p = P.read_yaml(ROOT / "params.yaml")
+    for bench in ("libero", "mimicgen"):
+        assert eval_section(p, bench, "clip_rt")["envs_per_worker"] == 4
+        assert eval_section(p, bench, "lada")["envs_per_worker"] == 1
+        assert "envs_per_worker_by_variant" not in eval_section(p, bench, "lada")
+    assert _robustness_setup(p, "clip_rt")[-1]["envs_per_worker"] == 4
+    assert _robustness_setup(p, None)[-1]["envs_per_worker"] == 1       # the experts: no policy to batch
+    bad = {"eval": {"libero": {"envs_per_worker_by_variant": {"clip_rt": 0}}}}
+    with pytest.raises(typer.Exit):
+        eval_section(bad, "libero", "clip_rt")
 
 
 def test_overlays_hold_only_differences():

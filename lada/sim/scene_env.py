@@ -48,7 +48,7 @@ class RobosuiteSceneMixin:
             for g in grippers:
                 g.current_action = np.zeros(g.dof)
 
-    def _step_raw(self, action: np.ndarray, two_phase: bool = True) -> None:
+    def _step_raw(self, action: np.ndarray, two_phase: bool = True, fast_substeps: bool = True) -> None:
         """One control step of the robosuite env: robosuite 1.4's ``MujocoEnv.step`` less the parts
         whose results nobody reads, bit-for-bit the same simulation (``tests/test_scene_env.py``).
 
@@ -78,7 +78,12 @@ class RobosuiteSceneMixin:
         - The observables (sampled every substep) and the observation dict: our envs run without
           camera observations and read the robot's state from ``sim`` (``robot_state``).
 
-        ``benchmarks/rollout.py --only step`` times robosuite's step, the previous loop and this one.
+        - robosuite's Python around the controller on those later substeps: ``fast_substeps``
+          (the default) runs them through :mod:`lada.sim.substep`, the same arithmetic on the
+          same operands (robosuite's own numba kernels), where robosuite's ``_pre_action`` spent
+          most of the step looking things up by name and taking each Jacobian twice.
+
+        ``benchmarks/rollout.py --only step`` times robosuite's step, the previous loops and this one.
         Callers still get the env's ``_post_action`` bookkeeping, the only place with side effects
         (LIBERO's object-state updates, robosuite's episode termination flag)."""
         env = self.raw
@@ -94,9 +99,10 @@ class RobosuiteSceneMixin:
                 # the controller takes a new goal on a policy step's first substep only
                 env._pre_action(action, True)
                 mujoco.mj_step(m, d)
+                control = self._substep_control() if fast_substeps else (lambda a: env._pre_action(a, False))
                 for _ in range(substeps - 1):
                     mujoco.mj_step1(m, d)
-                    env._pre_action(action, False)
+                    control(action)
                     mujoco.mj_step2(m, d)
         else:
             policy_step = True
@@ -108,6 +114,22 @@ class RobosuiteSceneMixin:
                 policy_step = False
         env.cur_time += env.control_timestep
         env._post_action(action)
+
+    _substep: Any = None            # lada.sim.substep.SubstepControl of the current controller
+
+    def _substep_control(self) -> Any:
+        """The control of a substep that is not a policy step: :class:`lada.sim.substep.SubstepControl`
+        (robosuite's arithmetic, a third of its time) where it covers the env, else robosuite's
+        ``_pre_action``. robosuite builds a new controller at every reset, so it is rebuilt then."""
+        env = self.raw
+        controller, data = getattr(env.robots[0], "controller", None), env.sim.data
+        cached = self._substep
+        if cached is None or cached[0] is not controller or cached[1] is not data:
+            from lada.sim.substep import substep_control
+
+            fast = substep_control(env)
+            self._substep = cached = (controller, data, fast if fast is not None else (lambda a: env._pre_action(a, False)))
+        return cached[2]
 
     _perturber: Any = None          # lada.sim.perturb.Perturber, built by set_perturbation
 

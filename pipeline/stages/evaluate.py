@@ -140,6 +140,23 @@ def check_request(benchmark: str, variant: str, suites: list[str], task_ids: dic
         check_checkpoint(checkpoint)
 
 
+def eval_section(params: dict[str, Any], benchmark: str, variant: str | None = None) -> dict[str, Any]:
+    """A copy of params ``eval.<benchmark>``, what every evaluation stage rolls out under, with its
+    ``envs_per_worker`` taken from ``envs_per_worker_by_variant.<variant>`` where that names the
+    variant: batched queries pay where the policy is a large share of a rollout (CLIP-RT*, queried
+    at every step) and not where they only change float rounding (docs/measurements.md, Rollouts)."""
+    section = dict((params.get("eval") or {}).get(benchmark) or {})
+    per_variant = section.pop("envs_per_worker_by_variant", None) or {}
+    if not isinstance(per_variant, dict):
+        _fail(f"params eval.{benchmark}.envs_per_worker_by_variant must map variants to env counts, got {per_variant!r}")
+    for v, n in per_variant.items():
+        if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+            _fail(f"params eval.{benchmark}.envs_per_worker_by_variant.{v} must be an int >= 1, got {n!r}")
+    if variant is not None and variant in per_variant:
+        section["envs_per_worker"] = per_variant[variant]
+    return section
+
+
 def run_evaluation(checkpoint: Path, tasks: list[Any], section: dict[str, Any], out: Path, run: Any,
                    trials: int | None, workers: int, params: dict[str, Any]) -> dict[str, Any]:
     """Roll one checkpoint out on ``tasks`` (resumable, records in ``out/episodes.parquet``)."""
@@ -243,7 +260,7 @@ def eval(  # noqa: A001 -- the stage is called `lada eval`
     from pipeline.params import load_params, repo_root
 
     params = load_params() if (repo_root() / "params.yaml").exists() else {}
-    section = dict((params.get("eval") or {}).get(benchmark) or {})
+    section = eval_section(params, benchmark, variant)
     if envs_per_worker is not None:
         section["envs_per_worker"] = envs_per_worker
     chosen = _suites_for(benchmark, suites, section)

@@ -171,14 +171,16 @@ def measure_families(families: Mapping[str, Mapping[str, str]], suites: list[str
 EXPERTS_JSON = Path("reports/metrics/experts_robustness.json")
 
 
-def _robustness_setup(params: Mapping[str, Any]) -> tuple[dict[str, dict[str, str]], list[str], dict[str, list[int]],
+def _robustness_setup(params: Mapping[str, Any], variant: str | None = None) -> tuple[dict[str, dict[str, str]], list[str], dict[str, list[int]],
                                                           int | None, dict[str, Any]]:
     """params ``robustness`` and ``eval.libero`` -> (families, suites, task ids, trials, section),
     checked; BadParameter names the key."""
     from lada.sim.base import get_suite
 
+    from pipeline.stages.evaluate import eval_section
+
     r = dict(params.get("robustness") or {})
-    section = dict((params.get("eval") or {}).get("libero") or {})
+    section = eval_section(dict(params), "libero", variant)
     try:
         families = parse_families(r.get("families"))
     except ValueError as e:
@@ -257,7 +259,7 @@ def eval_robustness(
     from pipeline.stages.evaluate import check_request, provenance
 
     params = load_params()
-    families, suites, task_ids, trials, section = _robustness_setup(params)
+    families, suites, task_ids, trials, section = _robustness_setup(params, variant)
     ckpt = checkpoint or Path("models/finetune") / f"{variant}-libero" / "model.pt"
     ref_path = unperturbed or Path("reports/metrics") / f"eval_libero@{variant}.json"
     if not ref_path.is_file():
@@ -293,7 +295,7 @@ def eval_twin(
     from lada.sim.base import get_suite
     from pipeline import tracking
     from pipeline.params import load_params
-    from pipeline.stages.evaluate import check_request, provenance, run_evaluations
+    from pipeline.stages.evaluate import check_request, eval_section, provenance, run_evaluations
 
     params = load_params()
     t = dict(params.get("twin") or {})
@@ -303,7 +305,7 @@ def eval_twin(
     except ValueError as e:
         raise typer.BadParameter(str(e)) from None
     # MimicGen's evaluation section (workers, envs), with the twin's protocol overrides on top
-    section = dict((params.get("eval") or {}).get("mimicgen") or {})
+    section = eval_section(params, "mimicgen", variant)
     section["protocol"] = {**dict(section.get("protocol") or {}), **dict(t.get("protocol") or {})}
     workers = int(section.get("workers") or 1)
     for fam in [{"suite": suite}, *families.values()]:

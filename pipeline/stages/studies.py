@@ -33,11 +33,11 @@ def eval_generalization(
     """Cross-task and similar-task generalization on LIBERO-Goal at each training-data ratio."""
     from pipeline import tracking
     from pipeline.params import load_params
-    from pipeline.stages.evaluate import provenance, run_evaluations
+    from pipeline.stages.evaluate import eval_section, provenance, run_evaluations
 
     params = load_params()
     g = dict(params.get("generalization") or {})
-    section = dict((params.get("eval") or {}).get("libero") or {})
+    section = eval_section(params, "libero", variant)
     settings = {"cross_task": list(g.get("cross_task") or []), "similar_task": list(g.get("similar_task") or [])}
     if not all(settings.values()):
         raise typer.BadParameter("params generalization.cross_task and .similar_task must list instructions")
@@ -73,11 +73,11 @@ def mimicgen_multitask(
     """Single-task vs multi-task training on Stack, StackThree and Threading (MimicGen)."""
     from pipeline import tracking
     from pipeline.params import load_params
-    from pipeline.stages.evaluate import provenance, run_evaluations
+    from pipeline.stages.evaluate import eval_section, provenance, run_evaluations
 
     params = load_params()
     m = dict(params.get("multitask") or {})
-    section = dict((params.get("eval") or {}).get("mimicgen") or {})
+    section = eval_section(params, "mimicgen", variant)
     families = dict(m.get("tasks") or {"Stack": "Stack_D0", "StackThree": "StackThree_D0",
                                         "Threading": "Threading_D0"})
     multi_path = multi_metrics or Path("reports/metrics") / f"eval_mimicgen@{variant}.json"
