@@ -29,6 +29,9 @@ import mujoco
 import numpy as np
 
 
+_clip = getattr(getattr(np, "_core", np).umath, "clip", np.clip)   # np.clip's ufunc, without its wrappers
+
+
 class SubstepControl:
     """``env._pre_action(action, policy_step=False)`` of a robosuite env with one OSC_POSE arm."""
 
@@ -54,6 +57,11 @@ class SubstepControl:
         self.torque_low = ctrlrange[self.arm_actuators, 0]
         self.torque_high = ctrlrange[self.arm_actuators, 1]
         self.grip_actuators = [sim.model.actuator_name2id(a) for a in self.gripper.actuators]
+        from robosuite.models.grippers.panda_gripper import PandaGripper
+
+        self._panda = type(self.gripper) is PandaGripper and self.gripper.dof == 1
+        # its ``np.array([-1.0, 1.0]) * self.speed``: the same product, once
+        self._panda_step = np.array([-1.0, 1.0]) * self.gripper.speed if self._panda else None
         grip_range = ctrlrange[self.grip_actuators]
         self.grip_bias = 0.5 * (grip_range[:, 1] + grip_range[:, 0])
         self.grip_weight = 0.5 * (grip_range[:, 1] - grip_range[:, 0])
@@ -95,7 +103,7 @@ class SubstepControl:
         desired_force = np.multiply(np.asarray(c.goal_pos) - ee_pos, kp[0:3]) + np.multiply(-ee_pos_vel, kd[0:3])
         desired_torque = np.multiply(ori_error, kp[3:6]) + np.multiply(-ee_ori_vel, kd[3:6])
         lambda_full, lambda_pos, lambda_ori, nullspace_matrix = self._opspace(mass_matrix, J_full, J_pos, J_ori)
-        if c.uncoupling:
+        if c.uncoupling:            # robosuite's OSC_POSE default (uncouple_pos_ori)
             decoupled_wrench = np.concatenate([np.dot(lambda_pos, desired_force), np.dot(lambda_ori, desired_torque)])
         else:
             decoupled_wrench = np.dot(lambda_full, np.concatenate([desired_force, desired_torque]))
@@ -105,8 +113,13 @@ class SubstepControl:
         c.new_update = True
         # SingleArm.control after run_controller: clip, gripper, write the arm's controls
         robot = self.robot
-        robot.torques = np.clip(torques, self.torque_low, self.torque_high)
-        gripper_action = self.gripper.format_action(action[self.control_dim:])
+        robot.torques = _clip(torques, self.torque_low, self.torque_high)
+        g = self.gripper
+        if self._panda:                 # PandaGripper.format_action, without its assert and property
+            g.current_action = _clip(g.current_action + self._panda_step * np.sign(action[self.control_dim:]), -1.0, 1.0)
+            gripper_action = g.current_action
+        else:
+            gripper_action = g.format_action(action[self.control_dim:])
         self._ctrl[self._grip] = self.grip_bias + self.grip_weight * gripper_action
         self._ctrl[self._arm] = robot.torques
 
