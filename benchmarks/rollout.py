@@ -16,6 +16,10 @@
     MUJOCO_GL=egl .venv/bin/python benchmarks/rollout.py [--episodes 4] [--max-steps 40]
     MUJOCO_GL=egl .venv/bin/python benchmarks/rollout.py --only batched [--workers 0] [--envs 4]
     MUJOCO_GL=egl .venv/bin/python benchmarks/rollout.py --only step [--step-rounds 6] [--step-steps 60]
+    MUJOCO_GL=egl .venv/bin/python benchmarks/rollout.py --only substeps [--checkpoint ...] [--batch-episodes 16]
+
+``--only substeps`` times the evaluator with and without the substep control (lada.sim.substep) on
+the same episodes, asserting the same records.
 """
 
 from __future__ import annotations
@@ -245,11 +249,62 @@ def batched(args) -> dict[str, float]:
     return res
 
 
+def substeps(args) -> dict[str, float]:
+    """The evaluator with the substep control (``lada.sim.substep``, the default) vs without it
+    (``_step_raw(fast_substeps=False)``, robosuite's ``_pre_action`` on every substep), one env in
+    this process, a LaDA or CLIP-RT* policy, the same episodes in alternating rounds, envs built
+    before the timing. Asserts the same records (task, init, success, steps) both ways: the
+    simulation is the same bit for bit, so only the time may differ."""
+    from lada.model import ModelConfig
+    from lada.policy import PolicyFactory
+    from lada.sim.base import get_suite
+    from lada.sim.rollout import evaluate, read_records
+    from lada.sim.scene_env import RobosuiteSceneMixin
+    from pipeline.params import image_size, load_params, render_options
+
+    tasks = get_suite("libero_object")[: args.tasks]
+    params = load_params()
+    size = image_size(params, tasks[0].suite)
+    over = {**render_options(params), **({"image_size": size} if size else {}), "max_steps": args.batch_max_steps}
+    if not args.checkpoint:
+        over["action_chunk"] = 8
+    factory = (PolicyFactory(args.checkpoint) if args.checkpoint else
+               FreshLadaPolicy(8, args.clip_model or ModelConfig.from_params(params.get("model")).clip_model))
+    inits = list(range(args.batch_episodes // len(tasks)))
+    ours = RobosuiteSceneMixin._step_raw
+
+    def split(self, action, two_phase=True, fast_substeps=True):
+        return ours(self, action, two_phase, False)
+
+    seconds = {"ours": 0.0, "split": 0.0}
+    outcomes: dict[str, list] = {}
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            evaluate(factory, tasks, over, workers=0, out_parquet=Path(tmp) / "warm.parquet", inits=[0])
+            for r in range(args.batch_rounds):
+                for which in (("ours", "split") if r % 2 == 0 else ("split", "ours")):
+                    RobosuiteSceneMixin._step_raw = ours if which == "ours" else split
+                    out = Path(tmp) / f"{which}_r{r}.parquet"
+                    t0 = time.perf_counter()
+                    evaluate(factory, tasks, over, workers=0, out_parquet=out, inits=inits)
+                    seconds[which] += time.perf_counter() - t0
+                    rec = sorted((x["task_id"], x["init_index"], x["success"], x["steps"]) for x in read_records(out))
+                    assert outcomes.setdefault(which, rec) == rec, f"{which}: outcomes changed between rounds"
+    finally:
+        RobosuiteSceneMixin._step_raw = ours
+    assert outcomes["ours"] == outcomes["split"], "the substep control changed an episode"
+    n = len(outcomes["ours"])
+    return {"episodes": n, "steps": float(sum(o[3] for o in outcomes["ours"])),
+            "successes": float(sum(o[2] for o in outcomes["ours"])),
+            **{f"episodes_per_s_{k}": args.batch_rounds * n / v for k, v in seconds.items()},
+            "ours_vs_split": seconds["split"] / seconds["ours"]}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--episodes", type=int, default=4)
     ap.add_argument("--max-steps", type=int, default=40)
-    ap.add_argument("--only", choices=("all", "batched", "step"), default="all")
+    ap.add_argument("--only", choices=("all", "batched", "step", "substeps"), default="all")
     ap.add_argument("--workers", type=int, default=0, help="batched section: worker processes (0: in this "
                     "process, envs built before the timing; >0: a pool, start-up and env builds included)")
     ap.add_argument("--envs", type=int, default=4, help="batched section: envs per worker")
@@ -267,6 +322,11 @@ def main() -> None:
     if args.only == "step":
         res = step_only(args)
         res["cpu_count"] = os.cpu_count() or 0
+        res["load_avg_1min"] = os.getloadavg()[0]
+        print(json.dumps({k: round(v, 3) for k, v in res.items()}, indent=1))
+        return
+    if args.only == "substeps":
+        res = substeps(args)
         res["load_avg_1min"] = os.getloadavg()[0]
         print(json.dumps({k: round(v, 3) for k, v in res.items()}, indent=1))
         return
