@@ -187,27 +187,34 @@ class TimedFactory:
         return policy
 
 
-def batched(args) -> dict[str, float]:
-    """W workers x E envs (batched queries) vs W workers x 1 env, a LaDA policy, the same episodes
-    in alternating rounds. In-process (W = 0) it also measures the policy's share p of the one-env
-    rollout, which bounds what batching can gain: 1 / (1 - p + p / E), if a batch of E queries cost
-    no more than one."""
+def _libero_object_setup(args) -> tuple[list, dict, object, list[int]]:
+    """The first ``--tasks`` tasks of libero_object, the evaluation stage's protocol overrides (params
+    render options and the benchmark's image size, ``--batch-max-steps``), the policy factory
+    (``--checkpoint``, else the profile's model at a fixed random init) and the init states."""
     from lada.model import ModelConfig
     from lada.policy import PolicyFactory
     from lada.sim.base import get_suite
-    from lada.sim.rollout import evaluate, read_records
     from pipeline.params import image_size, load_params, render_options
 
     tasks = get_suite("libero_object")[: args.tasks]
-    # the evaluation stage's frames: params render options and the benchmark's image size
     params = load_params()
     size = image_size(params, tasks[0].suite)
     over = {**render_options(params), **({"image_size": size} if size else {}), "max_steps": args.batch_max_steps}
     if not args.checkpoint:
         over["action_chunk"] = 8
-    base = (PolicyFactory(args.checkpoint) if args.checkpoint else
-            FreshLadaPolicy(8, args.clip_model or ModelConfig.from_params(params.get("model")).clip_model))
-    inits = list(range(args.batch_episodes // len(tasks)))
+    factory = (PolicyFactory(args.checkpoint) if args.checkpoint else
+               FreshLadaPolicy(8, args.clip_model or ModelConfig.from_params(params.get("model")).clip_model))
+    return tasks, over, factory, list(range(args.batch_episodes // len(tasks)))
+
+
+def batched(args) -> dict[str, float]:
+    """W workers x E envs (batched queries) vs W workers x 1 env, a LaDA policy, the same episodes
+    in alternating rounds. In-process (W = 0) it also measures the policy's share p of the one-env
+    rollout, which bounds what batching can gain: 1 / (1 - p + p / E), if a batch of E queries cost
+    no more than one."""
+    from lada.sim.rollout import evaluate, read_records
+
+    tasks, over, base, inits = _libero_object_setup(args)
     n = len(inits) * len(tasks)
     seconds = {1: 0.0, args.envs: 0.0}
     policy_s = {1: 0.0, args.envs: 0.0}
@@ -255,22 +262,10 @@ def substeps(args) -> dict[str, float]:
     this process, a LaDA or CLIP-RT* policy, the same episodes in alternating rounds, envs built
     before the timing. Asserts the same records (task, init, success, steps) both ways: the
     simulation is the same bit for bit, so only the time may differ."""
-    from lada.model import ModelConfig
-    from lada.policy import PolicyFactory
-    from lada.sim.base import get_suite
     from lada.sim.rollout import evaluate, read_records
     from lada.sim.scene_env import RobosuiteSceneMixin
-    from pipeline.params import image_size, load_params, render_options
 
-    tasks = get_suite("libero_object")[: args.tasks]
-    params = load_params()
-    size = image_size(params, tasks[0].suite)
-    over = {**render_options(params), **({"image_size": size} if size else {}), "max_steps": args.batch_max_steps}
-    if not args.checkpoint:
-        over["action_chunk"] = 8
-    factory = (PolicyFactory(args.checkpoint) if args.checkpoint else
-               FreshLadaPolicy(8, args.clip_model or ModelConfig.from_params(params.get("model")).clip_model))
-    inits = list(range(args.batch_episodes // len(tasks)))
+    tasks, over, factory, inits = _libero_object_setup(args)
     ours = RobosuiteSceneMixin._step_raw
 
     def split(self, action, two_phase=True, fast_substeps=True):
