@@ -62,6 +62,8 @@ def step_timings(env, task, rounds: int, steps: int) -> dict[str, float]:
     ``env.step`` has it. Each round replays one expert episode's actions from one init state under
     all four (their order rotated round by round: this machine drifts), and asserts their states
     and controls identical -> ms a control step of each and the ratios."""
+    import mujoco
+
     from lada.sim.base import make_expert
 
     expert = make_expert(task)
@@ -70,6 +72,9 @@ def step_timings(env, task, rounds: int, steps: int) -> dict[str, float]:
                 "split": lambda a: (env._step_raw(a, fast_substeps=False), env.success()),
                 "ours": lambda a: (env._step_raw(a), env.success())}
     t = dict.fromkeys(variants, 0.0)
+    m, d = env.sim.model._model, env.sim.data._data
+    substeps = int(env.raw.control_timestep / env.raw.model_timestep)
+    bare = 0.0
     for r in range(rounds):
         env.reset(r)
         expert.reset(env)
@@ -90,7 +95,18 @@ def step_timings(env, task, rounds: int, steps: int) -> dict[str, float]:
                 states[which].append(np.concatenate([env.get_state(), env.sim.data.ctrl]))
         for which in ("previous", "split", "ours"):
             assert np.array_equal(states[which], states["robosuite"]), f"{task.suite}: {which} != robosuite"
+        # as many bare physics substeps (mj_step1 + mj_step2, no controller) from the same init
+        # state: a step's cost without Python; the rest of each variant's time is its Python
+        env.reset(r)
+        t0 = time.perf_counter()
+        for _ in range(steps * substeps):
+            mujoco.mj_step1(m, d)
+            mujoco.mj_step2(m, d)
+        bare += time.perf_counter() - t0
     res = {f"{which}_step_ms": 1e3 * v / (rounds * steps) for which, v in t.items()}
+    res["bare_physics_step_ms"] = 1e3 * bare / (rounds * steps)
+    for which in ("split", "ours"):       # the share of a step that is not MuJoCo's own stepping
+        res[f"{which}_python_share"] = 1.0 - bare / t[which]
     res["step_speedup"] = t["robosuite"] / t["ours"]              # our control step vs robosuite's env.step
     res["previous_step_speedup"] = t["robosuite"] / t["previous"]
     res["ours_vs_previous"] = t["previous"] / t["ours"]

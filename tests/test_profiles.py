@@ -184,7 +184,7 @@ def test_the_paper_profile_is_the_paper_scale():
     assert p["mimicgen_variants"] == p["variants"] == ["lada", "no_scl", "no_aw", "clip_rt"]
 
 
-def test_every_evaluation_stage_batches_the_variants_the_params_name(monkeypatch, tmp_path):
+def test_every_evaluation_stage_batches_the_variants_the_params_name():
     """eval.<benchmark>.envs_per_worker_by_variant gives a variant its own envs per worker, in
     every stage that rolls out (they all take their section from eval_section); a bad value is a
     clear error naming the key."""
