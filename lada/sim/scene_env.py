@@ -99,7 +99,7 @@ class RobosuiteSceneMixin:
                 # the controller takes a new goal on a policy step's first substep only
                 env._pre_action(action, True)
                 mujoco.mj_step(m, d)
-                control = self._substep_control() if fast_substeps else (lambda a: env._pre_action(a, False))
+                control = self._substep_control() if fast_substeps else self._robosuite_substep
                 for _ in range(substeps - 1):
                     mujoco.mj_step1(m, d)
                     control(action)
@@ -119,8 +119,9 @@ class RobosuiteSceneMixin:
 
     def _substep_control(self) -> Any:
         """The control of a substep that is not a policy step: :class:`lada.sim.substep.SubstepControl`
-        (robosuite's arithmetic, a third of its time) where it covers the env, else robosuite's
-        ``_pre_action``. robosuite builds a new controller at every reset, so it is rebuilt then."""
+        (robosuite's arithmetic without its lookups by name: ``benchmarks/rollout.py --only step``)
+        where it covers the env, else robosuite's ``_pre_action``. robosuite builds a new controller
+        at every reset, so it is rebuilt then."""
         env = self.raw
         controller, data = getattr(env.robots[0], "controller", None), env.sim.data
         cached = self._substep
@@ -128,8 +129,12 @@ class RobosuiteSceneMixin:
             from lada.sim.substep import substep_control
 
             fast = substep_control(env)
-            self._substep = cached = (controller, data, fast if fast is not None else (lambda a: env._pre_action(a, False)))
+            self._substep = cached = (controller, data, fast if fast is not None else self._robosuite_substep)
         return cached[2]
+
+    def _robosuite_substep(self, action: np.ndarray) -> None:
+        """robosuite's own control of a substep that is not a policy step (no new goal)."""
+        self.raw._pre_action(action, False)
 
     _perturber: Any = None          # lada.sim.perturb.Perturber, built by set_perturbation
 
