@@ -115,8 +115,35 @@ def _client(uri: str):
 EXPERIMENT_KIND_TAG, EXPERIMENT_KIND = "mlflow.experimentKind", "custom_model_development"
 
 
+@contextlib.contextmanager
+def _first_touch_serialised(uri: str) -> Iterator[None]:
+    """Hold an exclusive lock on ``<db>.lock`` beside a sqlite store while it is opened.
+
+    MLflow creates and migrates the schema when a process first opens a store. Two stages that start
+    together on a new ``mlflow.db`` (``lada repro``'s two slots, a Prefect flow's tasks) otherwise
+    both run the migrations, and one dies with ``duplicate column name``. Opening a store whose
+    schema is current takes milliseconds, so every stage start takes the lock. No-op for http(s)."""
+    if not uri.startswith("sqlite:///"):
+        yield
+        return
+    import fcntl
+
+    lock = Path(uri[len("sqlite:///"):] + ".lock")
+    with open(lock, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def _experiment_id(uri: str) -> str:
     """Get or create the experiment; the sqlite store keeps its artifacts under ``<root>/mlartifacts``."""
+    with _first_touch_serialised(uri):
+        return _get_or_create_experiment(uri)
+
+
+def _get_or_create_experiment(uri: str) -> str:
     client = _client(uri)
     name = os.environ.get(EXPERIMENT_ENV, DEFAULT_EXPERIMENT)
     try:

@@ -390,3 +390,29 @@ def test_with_tracking_off_a_stage_still_writes_its_dvc_outputs_and_touches_no_s
     assert json.loads((tmp_path / "reports" / "metrics" / "x.json").read_text()) == {"heldout": {"l1": 0.5}, "n": 3}
     assert curve.read_text().splitlines() == ["step,L1,nested.a", "1,1,1", "2,0.5,2"]
     assert not list(tmp_path.rglob("mlflow.db")) and not (tmp_path / "mlartifacts").exists()
+
+
+_FIRST_TOUCH = """
+import sys, time
+from pipeline import tracking as T
+import mlflow  # noqa: F401  (imported before the start line, so every process starts at once)
+start = float(sys.argv[1])
+time.sleep(max(0.0, start - time.time()))
+print(T._experiment_id(sys.argv[2]))
+"""
+
+
+def test_stages_that_start_together_on_a_new_sqlite_store_all_get_the_experiment(tmp_path):
+    """Two stages of `lada repro` (or of a Prefect flow) often open a fresh mlflow.db at the same
+    moment. MLflow creates the schema on first touch and two processes doing it at once crashed one
+    with 'duplicate column name' (seen on 2026-12-21); the store's first touch is serialised."""
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    start = time.time() + 12.0           # after every process has imported mlflow (~3-6 s here)
+    env = {**os.environ, "MLFLOW_TRACKING_URI": uri}
+    procs = [subprocess.Popen([sys.executable, "-c", _FIRST_TOUCH, str(start), uri], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(4)]
+    outs = [p.communicate(timeout=120) for p in procs]
+    for p, (out, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-2000:]
+    ids = {out.strip().splitlines()[-1] for out, _ in outs}
+    assert len(ids) == 1, ids            # one experiment, whichever process made it
