@@ -98,10 +98,10 @@ pretrain:                        # lada.train.PretrainConfig; corpus = libero_90
   heldout_fraction: 0.15
   threads: 1                     # as finetune.threads
   batch_size: 32
-  steps: 400                     # held-out balanced accuracy over seeds 0-3 (docs/measurements.md): 400
-                                 # steps rotation 2.01-2.26x chance, translation 2.61-3.38x; 300 steps
-                                 # rotation 1.96-2.29x, translation 1.90-3.28x. 600 steps (one probe):
-                                 # rotation 2.20x, but Table 1's LaDA fell to 37/80 from 42/80
+  steps: 300                     # LaDA held-out translation accuracy in one 400-step run: 0.16 at step
+                                 # 200, 0.24 at 300, 0.27 at 400 (majority 0.094); 200 steps ended at 0.18
+                                 # 600 steps: rotation balanced accuracy 2.20x chance (300: 1.95x), but
+                                 # Table 1's LaDA fell to 37/80 from 42/80 (one probe, docs/measurements.md)
   temperature: 0.07
   lam: 1.0
   soft_weights: [4.0, 2.0, 1.0]   # (w_t, w_r, w_g) of S: a shared primitive counts by its information -ln P(match), ~4:2:1 here (docs/contrastive.md)
