@@ -72,6 +72,11 @@ def tracking_uri(root: str | os.PathLike[str] | None = None) -> str:
     return f"sqlite:///{(Path(root) if root else project_root()) / 'mlflow.db'}"
 
 
+def _sqlite_db(uri: str) -> Path | None:
+    """The database file of a ``sqlite:///<path>`` URI; None for any other store."""
+    return Path(uri[len("sqlite:///"):]) if uri.startswith("sqlite:///") else None
+
+
 def check_store(uri: str | None = None, timeout: float = 3.0) -> str:
     """Fail fast with a clear message if ``uri`` cannot be used; return it otherwise.
 
@@ -88,8 +93,7 @@ def check_store(uri: str | None = None, timeout: float = 3.0) -> str:
         except (urllib.error.URLError, OSError, ValueError) as e:
             raise TrackingStoreUnavailable(
                 f"MLflow tracking server {uri} is unreachable ({e}); nothing was computed. {hint}") from None
-    elif uri.startswith("sqlite:///"):
-        db = Path(uri[len("sqlite:///"):])
+    elif (db := _sqlite_db(uri)) is not None:
         folder = db.parent
         try:
             folder.mkdir(parents=True, exist_ok=True)
@@ -123,18 +127,15 @@ def _first_touch_serialised(uri: str) -> Iterator[None]:
     together on a new ``mlflow.db`` (``lada repro``'s two slots, a Prefect flow's tasks) otherwise
     both run the migrations, and one dies with ``duplicate column name``. Opening a store whose
     schema is current takes milliseconds, so every stage start takes the lock. No-op for http(s)."""
-    if not uri.startswith("sqlite:///"):
+    db = _sqlite_db(uri)
+    if db is None:
         yield
         return
     import fcntl
 
-    lock = Path(uri[len("sqlite:///"):] + ".lock")
-    with open(lock, "a") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
+    with open(db.with_name(db.name + ".lock"), "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)          # released when the file closes
+        yield
 
 
 def _experiment_id(uri: str) -> str:
@@ -152,9 +153,8 @@ def _get_or_create_experiment(uri: str) -> str:
             if exp.tags.get(EXPERIMENT_KIND_TAG) is None:       # made before the tag, or by hand
                 client.set_experiment_tag(exp.experiment_id, EXPERIMENT_KIND_TAG, EXPERIMENT_KIND)
             return exp.experiment_id
-        location = None
-        if uri.startswith("sqlite:///"):
-            location = (Path(uri[len("sqlite:///"):]).parent / "mlartifacts").resolve().as_uri()
+        db = _sqlite_db(uri)
+        location = (db.parent / "mlartifacts").resolve().as_uri() if db is not None else None
         return client.create_experiment(name, artifact_location=location, tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND})
     except Exception as e:  # noqa: BLE001 -- any store failure means the same thing to a stage
         if type(e).__name__ == "RestException" and "RESOURCE_ALREADY_EXISTS" in str(e):
