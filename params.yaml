@@ -98,16 +98,16 @@ pretrain:                        # lada.train.PretrainConfig; corpus = libero_90
   heldout_fraction: 0.15
   threads: 1                     # as finetune.threads
   batch_size: 32
-  steps: 300                     # LaDA held-out translation accuracy in one 400-step run: 0.16 at step
-                                 # 200, 0.24 at 300, 0.27 at 400 (majority 0.094); 200 steps ended at 0.18
-                                 # 600 steps: rotation balanced accuracy 2.20x chance (300: 1.95x), but
-                                 # Table 1's LaDA fell to 37/80 from 42/80 (one probe, docs/measurements.md)
+  steps: 600                     # held-out rotation balanced accuracy over seeds 0-3: 2.21-3.01x chance
+                                 # at 600 steps, 1.94-2.22x at 300, 1.99-2.24x at 400; translation 2.91-4.31x
+                                 # (1.92-3.21x at 300). Table 1 then needs the longer fine-tune below
+                                 # (docs/measurements.md, 2026-12-21)
   temperature: 0.07
   lam: 1.0
   soft_weights: [4.0, 2.0, 1.0]   # (w_t, w_r, w_g) of S: a shared primitive counts by its information -ln P(match), ~4:2:1 here (docs/contrastive.md)
   eval_every: 100
-  eval_batches: 32               # 1024 frames: the whole held-out split (681 frames of the default
-                                 # data). 8 batches read 256 of them (translation 0.219, majority 0.102)
+  eval_batches: 40               # 1280 frames: the whole held-out split (1259 frames of the default
+                                 # data; 32 batches read 1024 of them)
   checkpoint_every: 100
   optim: {lr: 0.001, warmup_steps: 20}
 
@@ -130,8 +130,9 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
   benchmarks:
     libero:                      # multi-task over the four evaluated LIBERO tasks (Table 1's rows)
       chunk: 8
-      steps: 3000                # LaDA on these 4 tasks: 1500 steps 16/80 with L1 still falling; 3000
-      sources:                   # steps 51/80 (spatial 12, object 15, goal 14, long 10 of 20), ~11 min
+      steps: 5000                # LaDA on these 4 tasks, from 600 pretraining steps: 58/80 and 55/80 (seeds
+      sources:                   # 0, 1; every suite >= 10 of 20). 3000 steps gave 42/80 from 300 pretraining
+                                 # steps (49 at 5000) and 25/80 from 400 (45 at 5000): docs/measurements.md
         libero_spatial: data/labelled/libero_spatial
         libero_object: data/labelled/libero_object
         libero_goal: data/labelled/libero_goal

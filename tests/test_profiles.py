@@ -201,7 +201,7 @@ def test_every_evaluation_stage_batches_the_variants_the_params_name():
     assert _robustness_setup(p, "clip_rt")[-1]["envs_per_worker"] == 4
     assert _robustness_setup(p, None)[-1]["envs_per_worker"] == 1       # the experts: no policy to batch
     bad = {"eval": {"libero": {"envs_per_worker_by_variant": {"clip_rt": 0}}}}
-    with pytest.raises(typer.Exit):
+    with pytest.raises(typer.BadParameter, match="envs_per_worker_by_variant.clip_rt"):
         eval_section(bad, "libero", "clip_rt")
 
 

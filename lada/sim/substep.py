@@ -29,7 +29,8 @@ import mujoco
 import numpy as np
 
 
-_clip = getattr(getattr(np, "_core", np).umath, "clip", np.clip)   # np.clip's ufunc, without its wrappers
+# np.clip's ufunc, without its Python wrappers (numpy 2's np._core.umath; np.clip where that is absent)
+_clip = getattr(getattr(getattr(np, "_core", None), "umath", None), "clip", np.clip)
 
 
 class SubstepControl:
@@ -45,36 +46,34 @@ class SubstepControl:
         sim = env.sim
         self.m, self.d = sim.model._model, sim.data._data
         self.sid = sim.model.site_name2id(c.eef_name)
-        self.qpos_index, self.qvel_index = c.qpos_index, c.qvel_index
         self.control_dim = c.control_dim
         self.action_dim = env.action_dim
         nv = self.m.nv
         self._jacp, self._jacr = np.zeros((3, nv)), np.zeros((3, nv))
         self._full_m = np.ndarray(shape=(nv, nv), dtype=np.float64, order="C")
-        self.arm_actuators = robot._ref_joint_actuator_indexes
+        # index arrays of the lists robosuite indexes with (fancy indexing with a list or its array
+        # is the same gather)
+        self._qp = np.asarray(c.qpos_index, dtype=np.intp)
+        self._qv = np.asarray(c.qvel_index, dtype=np.intp)
+        self._arm = np.asarray(robot._ref_joint_actuator_indexes, dtype=np.intp)
+        self._grip = np.asarray([sim.model.actuator_name2id(a) for a in self.gripper.actuators], dtype=np.intp)
         # SingleArm.torque_limits and Manipulator.grip_action read these from the model each call
         ctrlrange = sim.model.actuator_ctrlrange
-        self.torque_low = ctrlrange[self.arm_actuators, 0]
-        self.torque_high = ctrlrange[self.arm_actuators, 1]
-        self.grip_actuators = [sim.model.actuator_name2id(a) for a in self.gripper.actuators]
+        self.torque_low = ctrlrange[self._arm, 0]
+        self.torque_high = ctrlrange[self._arm, 1]
         from robosuite.models.grippers.panda_gripper import PandaGripper
 
         self._panda = type(self.gripper) is PandaGripper and self.gripper.dof == 1
         # its ``np.array([-1.0, 1.0]) * self.speed``: the same product, once
         self._panda_step = np.array([-1.0, 1.0]) * self.gripper.speed if self._panda else None
-        grip_range = ctrlrange[self.grip_actuators]
+        grip_range = ctrlrange[self._grip]
         self.grip_bias = 0.5 * (grip_range[:, 1] + grip_range[:, 0])
         self.grip_weight = 0.5 * (grip_range[:, 1] - grip_range[:, 0])
         # Views into MjData's buffers, which live as long as the data (each attribute read of the
-        # bindings builds a new view), and index arrays for the lists robosuite indexes with
-        # (the same elements: fancy indexing with a list or its array is the same gather).
+        # bindings builds a new view).
         d = self.d
         self._xpos, self._xmat, self._qpos, self._qvel = d.site_xpos, d.site_xmat, d.qpos, d.qvel
         self._qM, self._bias, self._ctrl = d.qM, d.qfrc_bias, d.ctrl
-        self._qp = np.asarray(self.qpos_index, dtype=np.intp)
-        self._qv = np.asarray(self.qvel_index, dtype=np.intp)
-        self._arm = np.asarray(self.arm_actuators, dtype=np.intp)
-        self._grip = np.asarray(self.grip_actuators, dtype=np.intp)
 
     def __call__(self, action: np.ndarray) -> None:
         if len(action) != self.action_dim:

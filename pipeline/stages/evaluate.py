@@ -16,7 +16,7 @@ import functools
 import json
 import os
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Mapping, Optional
 
 import typer
 
@@ -140,18 +140,21 @@ def check_request(benchmark: str, variant: str, suites: list[str], task_ids: dic
         check_checkpoint(checkpoint)
 
 
-def eval_section(params: dict[str, Any], benchmark: str, variant: str | None = None) -> dict[str, Any]:
+def eval_section(params: Mapping[str, Any], benchmark: str, variant: str | None = None) -> dict[str, Any]:
     """A copy of params ``eval.<benchmark>``, what every evaluation stage rolls out under, with its
     ``envs_per_worker`` taken from ``envs_per_worker_by_variant.<variant>`` where that names the
     variant: batched queries pay where the policy is a large share of a rollout (CLIP-RT*, queried
     at every step) and not where they only change float rounding (docs/measurements.md, Rollouts)."""
     section = dict((params.get("eval") or {}).get(benchmark) or {})
     per_variant = section.pop("envs_per_worker_by_variant", None) or {}
+    # BadParameter, not _fail: every evaluation stage calls this, and each reports it under its own name
     if not isinstance(per_variant, dict):
-        _fail(f"params eval.{benchmark}.envs_per_worker_by_variant must map variants to env counts, got {per_variant!r}")
+        raise typer.BadParameter(f"params eval.{benchmark}.envs_per_worker_by_variant must map variants "
+                                 f"to env counts, got {per_variant!r}")
     for v, n in per_variant.items():
         if not isinstance(n, int) or isinstance(n, bool) or n < 1:
-            _fail(f"params eval.{benchmark}.envs_per_worker_by_variant.{v} must be an int >= 1, got {n!r}")
+            raise typer.BadParameter(f"params eval.{benchmark}.envs_per_worker_by_variant.{v} must be an "
+                                     f"int >= 1, got {n!r}")
     if variant is not None and variant in per_variant:
         section["envs_per_worker"] = per_variant[variant]
     return section

@@ -180,7 +180,7 @@ def _robustness_setup(params: Mapping[str, Any], variant: str | None = None) -> 
     from pipeline.stages.evaluate import eval_section
 
     r = dict(params.get("robustness") or {})
-    section = eval_section(dict(params), "libero", variant)
+    section = eval_section(params, "libero", variant)       # a copy already
     try:
         families = parse_families(r.get("families"))
     except ValueError as e:
