@@ -6,6 +6,7 @@ core, what training ran with before the knob; 1; 2 ...), in one run.
     .venv/bin/python benchmarks/train.py [--steps 8] [--threads 0,1,2] [--variants lada,no_scl,no_aw,clip_rt]
     .venv/bin/python benchmarks/train.py --side-by-side [--steps 30] [--rounds 2]
     .venv/bin/python benchmarks/train.py --step-options [--steps 30] [--rounds 2]
+    .venv/bin/python benchmarks/train.py --components [--rounds 2] [--batch 32]
 
 Prints the best and the median samples/s over the steps after the first (the best is the least
 disturbed by other processes on a shared machine, as timeit's minimum), the ratio of each setting's
@@ -21,6 +22,14 @@ against the default before issue 21: one process with one thread per core and th
 Rounds of the same steps alternate. The samples/s of each are the sums over processes of their
 median step rates; each kind's last line is
 ``side by side, <kind>: N x 1 thread X samples/s vs 1 x N threads Y samples/s (R.RRx)``.
+
+``--components`` times, at one thread and in alternating rounds, the forward and backward of each
+part of a training step with the default model: the image tower on a batch of model-size frames,
+the text tower on Table 1's four instructions (a batch repeats them; each distinct row is encoded
+once), LaDA's whole fine-tuning path (fusion, adapter, action head, L1), and CLIP-RT*'s two text
+paths (its 50 motion phrases and its prompted instructions, trimmed to their last token as its
+training runs them, and the phrases untrimmed). Its last line is
+``components: image tower X ms, text tower Y ms, lada step Z ms, clip_rt phrases P ms (untrimmed U ms), clip_rt prompt Q ms``.
 
 ``--step-options`` measures the CPU options issue 21 names, each in its own one-thread process,
 in alternating rounds: ``nchw`` (the image tower in NCHW, as before 2026-12-17: the baseline),
@@ -39,6 +48,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import torch
@@ -142,6 +152,52 @@ def step_options(steps: int, batch: int, rounds: int) -> None:
     print(f"batch {batch}, {steps} steps, 1 thread, {rounds} rounds; load_avg_1min {os.getloadavg()[0]:.2f}")
 
 
+# Table 1's four task instructions (params.yaml eval.libero.tasks), as the LIBERO registry words them
+TABLE1_TASKS = {"libero_spatial": 2, "libero_object": 0, "libero_goal": 1, "libero_10": 5}
+
+
+def components(batch: int, rounds: int, reps: int = 10) -> dict[str, float]:
+    """Median ms (over ``rounds`` alternating rounds of ``reps`` calls, after a warm-up call) of the
+    forward + backward of each part of a training step, one thread, the default model."""
+    from lada.baselines import clip_rt as C
+    from lada.model import LadaModel, ModelConfig
+    from lada.sim.base import get_suite
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    model = LadaModel(ModelConfig(chunk=8))
+    instructions = [get_suite(s)[t].instruction for s, t in TABLE1_TASKS.items()]
+    rows = [instructions[i % len(instructions)] for i in range(batch)]
+    pixels = torch.randn(batch, 3, model.image_size, model.image_size)
+    tokens = model.tokenize(rows)
+    phrases = model.tokenize(C.PHRASES)
+    prompts = model.tokenize(C.prompted(rows))
+    target = torch.randn(batch, 8, 7)
+
+    def lada_step() -> torch.Tensor:
+        return (model.predict_actions(model.action_embedding(pixels, tokens)) - target).abs().mean()
+
+    parts = {
+        "image tower": lambda: model.encode_image(pixels).sum(),
+        "text tower": lambda: model.encode_text(tokens).sum(),
+        "lada step": lada_step,
+        "clip_rt phrases": lambda: model.encode_text(phrases, trim=True).sum(),
+        "clip_rt phrases untrimmed": lambda: model.encode_text(phrases).sum(),
+        "clip_rt prompt": lambda: model.encode_text(prompts, trim=True).sum(),
+    }
+    times: dict[str, list[float]] = {k: [] for k in parts}
+    for fn in parts.values():
+        fn().backward()
+    for _ in range(rounds):
+        for name, fn in parts.items():
+            model.zero_grad(set_to_none=True)
+            t0 = time.perf_counter()
+            for _ in range(reps):
+                fn().backward()
+            times[name].append(1e3 * (time.perf_counter() - t0) / reps)
+    return {k: float(torch.tensor(v).median()) for k, v in times.items()}
+
+
 def side_by_side(steps: int, batch: int, rounds: int) -> None:
     """For pretraining and fine-tuning: today's default use of the cores (one 1-thread process per
     core at once, each pinned, the library's NHWC tower) against the default before issue 21 (one
@@ -183,12 +239,23 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=2, help="--side-by-side: alternating rounds")
     ap.add_argument("--step-options", action="store_true", help="nchw vs the default (NHWC), compile and bf16 "
                     "autocast, one thread, alternating rounds")
+    ap.add_argument("--components", action="store_true", help="ms of each part of a training step's forward and "
+                    "backward (image tower, text tower, LaDA's step, CLIP-RT*'s text paths), one thread")
     ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)   # internal: a worker's threads
     ap.add_argument("--option-worker", default=None, help=argparse.SUPPRESS)     # internal: one run with an option
     ap.add_argument("--kind", default="finetune", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.option_worker is not None:
         print(json.dumps(_option_worker(a.option_worker, a.kind, a.worker or 1, a.steps, a.batch)))
+        return
+    if a.components:
+        ms = components(a.batch, a.rounds)
+        for k, v in ms.items():
+            print(f"{k:26s} {v:7.1f} ms", flush=True)
+        print(f"batch {a.batch}, 1 thread, {a.rounds} rounds; load_avg_1min {os.getloadavg()[0]:.2f}")
+        print(f"components: image tower {ms['image tower']:.1f} ms, text tower {ms['text tower']:.1f} ms, "
+              f"lada step {ms['lada step']:.1f} ms, clip_rt phrases {ms['clip_rt phrases']:.1f} ms "
+              f"(untrimmed {ms['clip_rt phrases untrimmed']:.1f} ms), clip_rt prompt {ms['clip_rt prompt']:.1f} ms")
         return
     if a.step_options:
         step_options(a.steps, a.batch, a.rounds)
