@@ -25,7 +25,7 @@ median step rates; each kind's last line is
 
 ``--components`` times, at one thread and in alternating rounds, the forward and backward of each
 part of a training step with the default model: the image tower on a batch of model-size frames,
-the text tower on Table 1's four instructions (a batch repeats them; each distinct row is encoded
+the text tower on Table 1's instructions (params.yaml ``eval.libero.tasks``) (a batch repeats them; each distinct row is encoded
 once), LaDA's whole fine-tuning path (fusion, adapter, action head, L1), and CLIP-RT*'s two text
 paths (its 50 motion phrases and its prompted instructions, trimmed to their last token as its
 training runs them, and the phrases untrimmed). Its last line is
@@ -152,10 +152,6 @@ def step_options(steps: int, batch: int, rounds: int) -> None:
     print(f"batch {batch}, {steps} steps, 1 thread, {rounds} rounds; load_avg_1min {os.getloadavg()[0]:.2f}")
 
 
-# Table 1's four task instructions (params.yaml eval.libero.tasks), as the LIBERO registry words them
-TABLE1_TASKS = {"libero_spatial": 2, "libero_object": 0, "libero_goal": 1, "libero_10": 5}
-
-
 def components(batch: int, rounds: int, reps: int = 10) -> dict[str, float]:
     """Median ms (over ``rounds`` alternating rounds of ``reps`` calls, after a warm-up call) of the
     forward + backward of each part of a training step, one thread, the default model."""
@@ -166,7 +162,11 @@ def components(batch: int, rounds: int, reps: int = 10) -> dict[str, float]:
     torch.set_num_threads(1)
     torch.manual_seed(0)
     model = LadaModel(ModelConfig(chunk=8))
-    instructions = [get_suite(s)[t].instruction for s, t in TABLE1_TASKS.items()]
+    import yaml
+
+    # Table 1's task instructions: the default profile's eval.libero.tasks, as the registry words them
+    tasks = yaml.safe_load((Path(__file__).resolve().parents[1] / "params.yaml").read_text())["eval"]["libero"]["tasks"]
+    instructions = [get_suite(s)[t].instruction for s, ts in tasks.items() for t in ts]
     rows = [instructions[i % len(instructions)] for i in range(batch)]
     pixels = torch.randn(batch, 3, model.image_size, model.image_size)
     tokens = model.tokenize(rows)
