@@ -72,16 +72,40 @@ stages:
     outs:
       - data/labelled
 
+  features:                                # the frozen image trunk's features of every frame (lada.data.features)
+    foreach: ${datasets}
+    do:
+      cmd: lada features --frames data/frames/${key} --out data/features/${key}
+      deps:
+        - data/frames/${key}
+        - lada/data/features.py
+        - lada/data/frames.py
+        - lada/data/schema.py
+        - lada/model.py
+        - lada/model_configs
+        - lada/towers.py
+        - pipeline/stages/features.py
+      params:
+        - model
+      outs:
+        - data/features/${key}
+      metrics:
+        - reports/metrics/features@${key}.json:
+            cache: false
+
   pretrain:                                # the LaDA objective and its ablations, CLIP-RT*
     foreach: ${variants}
     do:
       cmd: lada pretrain --variant ${item} --resume-auto     # an interrupted repro continues its checkpoint
       deps:
         - data/labelled
+        - data/features
         - lada/train
         - lada/variants.py
+        - lada/data/features.py
         - lada/hashing.py
         - lada/model.py
+        - lada/towers.py
         - lada/losses.py
         - lada/soft_labels.py
         - lada/baselines/clip_rt.py
@@ -112,10 +136,13 @@ stages:
       deps: &finetune_deps                 # finetune_study's too
         - models/pretrain/${item.variant}
         - data/labelled
+        - data/features
         - lada/train
         - lada/variants.py
+        - lada/data/features.py
         - lada/hashing.py
         - lada/model.py
+        - lada/towers.py
         - lada/losses.py
         - lada/soft_labels.py
         - lada/baselines/clip_rt.py
@@ -137,6 +164,7 @@ stages:
         - finetune.normalization
         - finetune.threads
         - finetune.freeze
+        - finetune.feature_root
         - finetune.benchmarks.${item.benchmark}
       outs:
         - models/finetune/${item.variant}-${item.benchmark}:
@@ -173,6 +201,7 @@ stages:
       - finetune.normalization
       - finetune.threads
       - finetune.freeze
+      - finetune.feature_root
       - finetune.benchmarks.goal_r0
       - finetune.benchmarks.goal_r20
       - finetune.benchmarks.goal_r50
@@ -248,6 +277,8 @@ stages:
         - lada/hashing.py
         - lada/stats.py
         - lada/model.py
+        - lada/towers.py
+        - lada/data/features.py
         - lada/train
         - lada/variants.py
         - lada/baselines/clip_rt.py
@@ -290,6 +321,8 @@ stages:
         - lada/stats.py
         - pipeline/stages/studies.py
         - lada/model.py
+        - lada/towers.py
+        - lada/data/features.py
         - lada/train
         - lada/variants.py
         - lada/baselines/clip_rt.py
@@ -326,6 +359,8 @@ stages:
         - lada/stats.py
         - pipeline/stages/studies.py
         - lada/model.py
+        - lada/towers.py
+        - lada/data/features.py
         - lada/train
         - lada/variants.py
         - lada/baselines/clip_rt.py
@@ -379,6 +414,8 @@ stages:
         - lada/hashing.py
         - lada/stats.py
         - lada/model.py
+        - lada/towers.py
+        - lada/data/features.py
         - lada/train
         - lada/variants.py
         - lada/baselines/clip_rt.py
@@ -415,6 +452,8 @@ stages:
         - lada/hashing.py
         - lada/stats.py
         - lada/model.py
+        - lada/towers.py
+        - lada/data/features.py
         - lada/train
         - lada/variants.py
         - lada/baselines/clip_rt.py
@@ -447,6 +486,8 @@ stages:
       - data/labelled
       - lada/embeddings.py
       - lada/model.py
+      - lada/towers.py
+      - lada/data/features.py
       - lada/policy.py
       - lada/hashing.py
       - lada/train

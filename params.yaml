@@ -16,12 +16,14 @@ primitives:                      # Π (lada.primitives.PrimitiveSpec)
   gripper_threshold: 0.5
 
 model:                           # lada.model.ModelConfig
-  clip_model: lada-tiny-rn       # paper: ViT-L-14. A 64-px CLIP ModifiedResNet: from random init it
-                                 # learns from ~6k frames in minutes; the tiny ViT (lada-tiny) did not
-  pretrained: null               # paper: a local OpenCLIP checkpoint path
+  clip_model: lada-effnet-minilm # paper: ViT-L-14. Pretrained towers from registry wheels (lada/towers.py):
+                                 # ImageNet EfficientNet-Lite0 at 128 px, the all-MiniLM-L6-v2 sentence
+                                 # encoder; lada-tiny-rn (a random-init 64-px CLIP ResNet) is the old default
+  pretrained: wheels             # the towers' shipped weights; null = random init; paper: a local checkpoint
   hidden_dim: 512
   chunk: 8                       # overridden per benchmark (LIBERO 8, MimicGen 4)
-  freeze: none
+  freeze: towers                 # both pretrained trunks frozen, their projections trained: training reads
+                                 # the trunk's features from data/features (`lada features`)
 
 # ---- rendering: one set of options for demonstrations and evaluation (training frames = eval frames)
 render:                          # lada.sim.render.RenderConfig; paper: both true (robosuite's defaults)
@@ -39,14 +41,17 @@ demos:                           # `lada demos` per corpus: scripted experts, re
   frame_stride: 1
   image_encoding: jpeg
   corpora:                       # suite -> tasks and demonstration attempts per task
-    # One task per LIBERO suite with many demonstrations each: a 64-px policy trained on 40
-    # demonstrations of one task solved it 46/50 times; with a few demonstrations of many tasks
-    # every rollout failed. Single pick-and-place tasks the experts solve 50/50.
-    libero_spatial: {tasks: "2", per_task: 30}     # black bowl from the table centre onto the plate
-    libero_object: {tasks: "0", per_task: 30}      # alphabet soup into the basket
-    libero_goal: {tasks: "1,2,5", per_task: 20}    # 1: bowl on the stove (Table 1); 2 and 5: the
-                                                   # generalization study's held-out instructions
-    libero_10: {tasks: "5", per_task: 30}          # book into the caddy's back compartment
+    # Table 1: three tasks per LIBERO suite in one model, so the instruction decides (libero_goal's
+    # share one scene; libero_spatial's differ only in which black bowl). All six scored 1.00 for the
+    # experts on the 50 official init states (docs/experts.md). With the random-init tiny towers
+    # this failed (few demonstrations of many tasks: every rollout failed); issue 38 gives it the
+    # pretrained, frozen towers
+    libero_spatial: {tasks: "0,2,3", per_task: 20}   # bowl between plate and ramekin / table centre / on the cookie box
+    libero_object: {tasks: "0,1,2", per_task: 20}    # alphabet soup / cream cheese / salad dressing into the basket
+    libero_goal: {tasks: "1,2,4,5,9", per_task: 20}  # 1, 4, 9: Table 1 (bowl on the stove, bowl on top of the
+                                                     # cabinet, wine bottle on the rack); 2 and 5: the
+                                                     # generalization study's held-out instructions
+    libero_10: {tasks: "0,2,5", per_task: 20}        # soup + sauce into the basket / stove + moka pot / book into the caddy
     libero_90: {tasks: "0-2", per_task: 2}         # pretraining corpus (with MimicGen)
     Coffee_D0: {tasks: "0", per_task: 2}
     Coffee_D1: {tasks: "0", per_task: 2}
@@ -105,6 +110,8 @@ pretrain:                        # lada.train.PretrainConfig; corpus = libero_90
   temperature: 0.07
   lam: 1.0
   soft_weights: [4.0, 2.0, 1.0]   # (w_t, w_r, w_g) of S: a shared primitive counts by its information -ln P(match), ~4:2:1 here (docs/contrastive.md)
+  feature_root: data/features    # the image trunk's cached features (dvc stage features@<dataset>)
+  augment: {enabled: false}      # cached features are of the unaugmented frames (lada.data.features)
   eval_every: 100
   eval_batches: 40               # 1280 frames: the whole held-out split (1259 frames of the default
                                  # data; 32 batches read 1024 of them)
@@ -122,13 +129,14 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
   eval_batches: 32               # held-out frames read: up to 32 x batch_size
   checkpoint_every: 500
   optim: {lr: 0.001, warmup_steps: 20}
-  freeze: none                   # model.freeze for fine-tuning only (the paper fine-tunes everything)
+  freeze: towers                 # model.freeze for fine-tuning only (the paper fine-tunes everything)
+  feature_root: data/features
   augment: {enabled: false}      # OpenVLA's augmentation (paper profile); off at this data scale
   normalization: mean_std        # action targets (a - mean) / std: no clamp, so every recorded action
                                  # survives the round trip (q01_q99, OpenVLA's, clips the 2 % extremes:
                                  # a replayed Stack_D0 expert then failed 2 of 10)
   benchmarks:
-    libero:                      # multi-task over the four evaluated LIBERO tasks (Table 1's rows)
+    libero:                      # multi-task over Table 1's twelve LIBERO tasks (three a suite)
       chunk: 8
       steps: 5000                # LaDA on these 4 tasks, from 600 pretraining steps: 58/80 and 55/80 (seeds
       sources:                   # 0, 1; every suite >= 10 of 20). 3000 steps gave 42/80 from 300 pretraining
@@ -199,8 +207,8 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
 eval:                            # protocols of DESIGN.md; fewer tasks and trials in this profile
   libero:
     suites: [libero_spatial, libero_object, libero_goal, libero_10]
-    tasks: {libero_spatial: [2], libero_object: [0], libero_goal: [1], libero_10: [5]}  # paper: all 10
-    trials: 20                   # official init states per task (paper: 50); every variant the same 20
+    tasks: {libero_spatial: [0, 2, 3], libero_object: [0, 1, 2], libero_goal: [1, 4, 9], libero_10: [0, 2, 5]}  # paper: all 10
+    trials: 7                    # official init states per task (paper: 50): 21 episodes a suite column, every variant the same
     workers: 1                   # one process a stage, its core's (`lada repro` runs two stages at once)
     envs_per_worker: 1           # one env a worker: 4 envs with batched queries ran 1.00-1.06x the episodes/s
                                  # (the tiny policy is ~7 % of a rollout: bound 1.06x) and, with a trained
@@ -225,7 +233,7 @@ generalization:                  # LIBERO-Goal (paper §4.3); the held-out instr
   trials: 20                     # init states per held-out instruction: 20 episodes a bar
 
 robustness:                      # eval_robustness@<variant> (docs/robustness.md): Table 1's model on
-  trials: 5                      # Table 1's tasks (eval.libero.tasks), init states 0-4 of each: 4 x 5 = 20
+  trials: 2                      # Table 1's tasks (eval.libero.tasks), init states 0-1 of each: 12 x 2 = 24
                                  # episodes a cell, paired with the same episodes of eval_libero@<variant>
   families:                      # name -> {pro: LIBERO-PRO perturbation} | {perturb: "family:magnitude"}
     swap: {pro: swap}            # object positions swapped (the paper's real-robot "object pose, box placement")

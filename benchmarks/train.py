@@ -7,6 +7,7 @@ core, what training ran with before the knob; 1; 2 ...), in one run.
     .venv/bin/python benchmarks/train.py --side-by-side [--steps 30] [--rounds 2]
     .venv/bin/python benchmarks/train.py --step-options [--steps 30] [--rounds 2]
     .venv/bin/python benchmarks/train.py --components [--rounds 2] [--batch 32]
+    .venv/bin/python benchmarks/train.py --cache [--steps 40] [--rounds 2]
 
 Prints the best and the median samples/s over the steps after the first (the best is the least
 disturbed by other processes on a shared machine, as timeit's minimum), the ratio of each setting's
@@ -31,6 +32,12 @@ paths (its 50 motion phrases and its prompted instructions, trimmed to their las
 training runs them, and the phrases untrimmed). Its last line is
 ``components: image tower X ms, text tower Y ms, lada step Z ms, clip_rt phrases P ms (untrimmed U ms), clip_rt prompt Q ms``.
 
+``--cache`` times a fine-tuning step (chunk 8, one thread, no augmentation) on the same labelled frames
+three ways in alternating rounds: end to end with the old default's random-init ``lada-tiny-rn``
+towers, end to end with the pretrained towers (frozen trunks), and on the trunk features that
+``lada features`` caches (the default profile). Its last line is
+``cache: fine-tuning step on cached features X ms vs end-to-end Y ms (lada-tiny-rn, R.RRx) and Z ms (...)``.
+
 ``--step-options`` measures the CPU options issue 21 names, each in its own one-thread process,
 in alternating rounds: ``nchw`` (the image tower in NCHW, as before 2026-12-17: the baseline),
 ``default`` (the library: a ModifiedResNet tower in NHWC), ``compile`` (``torch.compile`` of the
@@ -51,6 +58,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
@@ -170,7 +178,10 @@ def components(batch: int, rounds: int, reps: int = 10) -> dict[str, float]:
     rows = [instructions[i % len(instructions)] for i in range(batch)]
     pixels = torch.randn(batch, 3, model.image_size, model.image_size)
     tokens = model.tokenize(rows)
-    phrases = model.tokenize(C.PHRASES)
+    # a full-size vocabulary (every axis with MAGNITUDES_PER_SIGN values a sign): the phrase count
+    # is what costs; a run fits its own magnitudes to its training actions
+    demo = np.random.default_rng(0).normal(scale=[0.01] * 3 + [0.05] * 3 + [1.0], size=(2000, 7))
+    phrases = model.tokenize(C.fit_vocabulary(demo).phrases)
     prompts = model.tokenize(C.prompted(rows))
     target = torch.randn(batch, 8, 7)
 
@@ -228,6 +239,46 @@ def side_by_side(steps: int, batch: int, rounds: int) -> None:
               flush=True)
 
 
+CACHE_RUNS = {   # name -> model config of the fine-tune timed by --cache
+    "end-to-end (lada-tiny-rn, the old default)": dict(clip_model="lada-tiny-rn", pretrained=None, freeze="none"),
+    "end-to-end (pretrained towers, frozen trunks)": dict(clip_model="lada-effnet-minilm", pretrained="wheels",
+                                                          freeze="towers"),
+    "cached features (pretrained towers, the default)": dict(clip_model="lada-effnet-minilm", pretrained="wheels",
+                                                             freeze="towers"),
+}
+
+
+def cache_side_by_side(steps: int, batch: int, rounds: int) -> dict[str, float]:
+    """Median ms of a fine-tuning step (chunk 8, no augmentation, one thread) of each CACHE_RUNS
+    entry on the same labelled frames (128 px PNGs, 12 episodes), in alternating rounds; the cached
+    run reads the features `lada features` would write (computed once, not timed)."""
+    from train_fixtures import write_frames
+    from lada.data.features import compute_features
+    from lada.model import LadaModel, ModelConfig
+    from lada.train import FinetuneConfig, finetune
+    torch.set_num_threads(1)
+    times: dict[str, list[float]] = {k: [] for k in CACHE_RUNS}
+    with tempfile.TemporaryDirectory() as d:
+        frames = Path(d) / "labelled" / "bench"
+        write_frames(frames, episodes=12, steps=24, size=128)
+        compute_features(frames, LadaModel(ModelConfig(**CACHE_RUNS["cached features (pretrained towers, the default)"])),
+                         Path(d) / "features" / "bench")
+        for r in range(rounds):
+            for name, model in CACHE_RUNS.items():
+                ms: list[float] = []
+
+                def log(m, s, ms=ms):
+                    if "samples_per_s" in m and s > 2:         # the first steps warm caches up
+                        ms.append(1000.0 * batch / m["samples_per_s"])
+                cfg = FinetuneConfig(sources={"bench": str(frames)}, model=ModelConfig(chunk=8, **model), threads=1,
+                                     steps=steps, batch_size=batch, eval_every=10**6, eval_batches=1,
+                                     checkpoint_every=10**6, heldout_fraction=0.1, augment={"enabled": False},
+                                     feature_root=str(Path(d) / "features") if name.startswith("cached") else None)
+                finetune(cfg, Path(d) / f"run{r}-{len(times[name])}", log_fn=log)
+                times[name].extend(ms)
+    return {k: float(np.median(v)) for k, v in times.items()}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=8)
@@ -244,7 +295,19 @@ def main() -> None:
     ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)   # internal: a worker's threads
     ap.add_argument("--option-worker", default=None, help=argparse.SUPPRESS)     # internal: one run with an option
     ap.add_argument("--kind", default="finetune", help=argparse.SUPPRESS)
+    ap.add_argument("--cache", action="store_true", help="a fine-tuning step on cached trunk features vs end to end "
+                    "(the old default's tiny towers, and the pretrained towers without the cache), side by side")
     a = ap.parse_args()
+    if a.cache:
+        ms = cache_side_by_side(a.steps if a.steps != 8 else 40, a.batch, a.rounds)
+        for k, v in ms.items():
+            print(f"{k:50s} {v:8.1f} ms a step", flush=True)
+        names = list(CACHE_RUNS)
+        print(f"batch {a.batch}, chunk 8, 1 thread, {a.rounds} rounds; load_avg_1min {os.getloadavg()[0]:.2f}")
+        print(f"cache: fine-tuning step on cached features {ms[names[2]]:.1f} ms vs end-to-end "
+              f"{ms[names[0]]:.1f} ms (lada-tiny-rn, {ms[names[0]] / ms[names[2]]:.2f}x) and "
+              f"{ms[names[1]]:.1f} ms (the same towers uncached, {ms[names[1]] / ms[names[2]]:.2f}x)")
+        return
     if a.option_worker is not None:
         print(json.dumps(_option_worker(a.option_worker, a.kind, a.worker or 1, a.steps, a.batch)))
         return

@@ -7,10 +7,20 @@ action embedding A, the primitive heads of L_IL and the MLP action head of fine-
     heads(A) -> {translation (B, n_t), rotation (B, n_r), gripper (B, 2)}
     action_head(A) -> (B, K, 7)                           normalised canonical actions
 
-``clip_model`` is any OpenCLIP model name; ``lada-tiny-rn`` (the default profile's: a 64-px
-CLIP ModifiedResNet + 2-layer text transformer) and ``lada-tiny`` (a 96-px ViT) are registered
-from ``lada/model_configs/``. ``pretrained`` is an OpenCLIP tag
-or a local checkpoint path; nothing is downloaded unless a tag is asked for.
+``clip_model`` is any OpenCLIP model name; ours are registered from ``lada/model_configs/``:
+``lada-effnet-minilm`` (the default profile's: an ImageNet EfficientNet-Lite0 image tower at 128 px
+and the all-MiniLM-L6-v2 sentence encoder, both from registry wheels, :mod:`lada.towers`),
+``lada-tiny-rn`` (a 64-px CLIP ModifiedResNet + 2-layer text transformer, random init) and
+``lada-tiny`` (a 96-px ViT). ``pretrained`` is ``"wheels"`` (the shipped tower weights of a model
+named in ``lada.towers.TOWERS``), an OpenCLIP tag or a local checkpoint path, or null (random
+init); nothing is downloaded unless a tag is asked for.
+
+``freeze: towers`` freezes the two pretrained trunks (the timm network and the BERT encoder) and
+keeps their linear projections trainable: a frozen trunk's output is a pure function of the
+frame or string, so training reads it from a feature cache (``lada features``, see
+:meth:`LadaModel.trunk_image_features`) and a step costs only projections, FiLM, adapter and heads.
+Frozen trunks stay in eval mode (BatchNorm statistics and dropout of the pretrained networks are
+never trained), so a cached feature equals the live one at evaluation.
 """
 
 from __future__ import annotations
@@ -28,7 +38,7 @@ import torch.nn.functional as F
 from lada.primitives import PrimitiveSpec
 
 _CONFIG_DIR = Path(__file__).parent / "model_configs"
-FREEZE_CHOICES = ("none", "vision", "text", "all")
+FREEZE_CHOICES = ("none", "vision", "text", "all", "towers")
 OPENAI_MEAN = (0.48145466, 0.4578275, 0.40821073)
 OPENAI_STD = (0.26862954, 0.26130258, 0.27577711)
 
@@ -46,10 +56,10 @@ def open_clip_module():
 @dataclass(frozen=True)
 class ModelConfig:
     clip_model: str = "lada-tiny-rn"
-    pretrained: str | None = None      # OpenCLIP tag or local checkpoint path
+    pretrained: str | None = None      # "wheels" (lada.towers), OpenCLIP tag or local checkpoint path
     hidden_dim: int = 512              # MLP adapter and action head width
     chunk: int = 8                     # K actions predicted per query
-    freeze: str = "none"               # none | vision | text | all (both encoders)
+    freeze: str = "none"               # none | vision | text | all (both encoders) | towers (both trunks)
 
     def __post_init__(self) -> None:
         if self.freeze not in FREEZE_CHOICES:
@@ -58,6 +68,13 @@ class ModelConfig:
             raise ValueError(f"hidden_dim and chunk must be >= 1, got {self.hidden_dim}, {self.chunk}")
         if self.pretrained and not Path(self.pretrained).exists() and "/" in self.pretrained:
             raise ValueError(f"pretrained checkpoint not found: {self.pretrained}")
+        from lada.towers import TOWERS
+        if self.pretrained == "wheels" and self.clip_model not in TOWERS:
+            raise ValueError(f"pretrained: wheels needs a model with shipped tower weights "
+                             f"({', '.join(TOWERS)}), got clip_model {self.clip_model!r}")
+        if self.freeze == "towers" and self.clip_model not in TOWERS:
+            raise ValueError(f"freeze: towers needs a timm + HF tower model ({', '.join(TOWERS)}), "
+                             f"got clip_model {self.clip_model!r}")
 
     @classmethod
     def from_params(cls, d: dict[str, Any] | None) -> "ModelConfig":
@@ -120,8 +137,14 @@ class LadaModel(nn.Module):
         self.cfg = cfg = cfg or ModelConfig()
         self.spec = spec = spec or PrimitiveSpec()
         oc = open_clip_module()
-        with _quiet_random_init(weights_follow and not cfg.pretrained):
-            clip, _, _ = oc.create_model_and_transforms(cfg.clip_model, pretrained=cfg.pretrained)
+        from lada import towers
+        self.towers = towers.TOWERS.get(cfg.clip_model)     # None: an OpenCLIP model of one piece
+        if self.towers is not None:
+            clip, tokenizer = self._build_towers(oc, cfg, weights_follow)
+        else:
+            with _quiet_random_init(weights_follow and not cfg.pretrained):
+                clip, _, _ = oc.create_model_and_transforms(cfg.clip_model, pretrained=cfg.pretrained)
+            tokenizer = oc.get_tokenizer(cfg.clip_model)
         self.clip = clip
         # A convolutional image tower (the default profile's ModifiedResNet) runs in NHWC: on this
         # CPU oneDNN's convolutions are faster in it (a pretraining step 1.24x, fine-tuning 1.03x at
@@ -133,16 +156,16 @@ class LadaModel(nn.Module):
         self._channels_last = isinstance(clip.visual, ModifiedResNet)
         if self._channels_last:
             clip.visual.to(memory_format=torch.channels_last)
-        self._tokenizer = oc.get_tokenizer(cfg.clip_model)
+        self._tokenizer = tokenizer
         self._token_cache: dict[str, torch.Tensor] = {}        # see tokenize()
+        self._pooled_text: dict[str, torch.Tensor] = {}        # see embed_texts()
         size = clip.visual.image_size
         self.image_size = int(size[0] if isinstance(size, (tuple, list)) else size)
         mean = getattr(clip.visual, "image_mean", None) or OPENAI_MEAN
         std = getattr(clip.visual, "image_std", None) or OPENAI_STD
         self.register_buffer("_mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("_std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
-        e = self.embed_dim = int(clip.text_projection.shape[1] if isinstance(clip.text_projection, torch.Tensor)
-                                 else clip.text_projection.out_features)
+        e = self.embed_dim = int(oc.get_model_config(cfg.clip_model)["embed_dim"])
         self.image_norm = nn.BatchNorm1d(e, affine=False)   # see fuse()
         self.film = FiLM(e, e)
         self.adapter = mlp(e, cfg.hidden_dim, e)
@@ -152,12 +175,57 @@ class LadaModel(nn.Module):
         self.action_head = mlp(e, cfg.hidden_dim, cfg.chunk * 7)
         self._freeze(cfg.freeze)
 
+    @staticmethod
+    def _build_towers(oc: Any, cfg: ModelConfig, weights_follow: bool) -> tuple[nn.Module, Any]:
+        """A timm image tower + HF text tower model of ours (lada.towers): placeholders resolved to
+        the unpacked weights; with ``pretrained: wheels`` the image trunk takes the remapped
+        ImageNet state dict and the text encoder MiniLM's weights (else both start at random)."""
+        from open_clip.tokenizer import HFTokenizer
+        from lada import towers
+        base = oc.get_model_config(cfg.clip_model)
+        over = towers.build_overrides(base)
+        wheels = cfg.pretrained == "wheels" and not weights_follow
+        pre = towers.PREPROCESS.get(cfg.clip_model)
+        with towers.quiet_transformers():
+            clip = oc.create_model(cfg.clip_model, pretrained=None, pretrained_text=wheels,
+                                   force_preprocess_cfg=pre, **over)
+        if wheels:
+            sd = {k: v for k, v in towers.lite0_state_dict().items() if not k.startswith("classifier.")}
+            clip.visual.trunk.load_state_dict(sd, strict=True)
+        text = over.get("text_cfg", base["text_cfg"])
+        tok = HFTokenizer(text["hf_tokenizer_name"], context_length=text["context_length"])
+        return clip, tok
+
     def _freeze(self, what: str) -> None:
         vision = what in ("vision", "all")
         text = what in ("text", "all")
+        trunks = ("visual.trunk.", "text.transformer.") if what == "towers" else ()
         for name, p in self.clip.named_parameters():
-            if (vision and name.startswith("visual.")) or (text and not name.startswith("visual.")):
+            if (vision and name.startswith("visual.")) or (text and not name.startswith("visual.")) \
+                    or name.startswith(trunks):
                 p.requires_grad_(False)
+
+    def frozen_trunks(self) -> dict[str, nn.Module]:
+        """The pretrained trunks whose parameters are all frozen: {"image": ..., "text": ...}."""
+        if self.towers is None:
+            return {}
+        parts = {"image": self.clip.visual.trunk, "text": self.clip.text.transformer}
+        return {k: m for k, m in parts.items() if not any(p.requires_grad for p in m.parameters())}
+
+    def tower_info(self) -> dict[str, Any]:
+        """What a checkpoint records of the towers: model name, start weights and their sha256."""
+        from lada.towers import describe
+        info = describe(self.cfg.clip_model, self.cfg.pretrained)
+        return {**info, "freeze": self.cfg.freeze, "frozen_trunks": sorted(self.frozen_trunks())}
+
+    def train(self, mode: bool = True) -> "LadaModel":
+        """As ``nn.Module.train``, but frozen pretrained trunks stay in eval mode: their BatchNorm
+        statistics and dropout are the pretrained network's, and a cached feature (computed in eval
+        mode) must equal what the live trunk gives."""
+        super().train(mode)
+        for m in self.frozen_trunks().values():
+            m.eval()
+        return self
 
     # ---- inputs -------------------------------------------------------------------------------
     def preprocess(self, images: torch.Tensor) -> torch.Tensor:
@@ -191,6 +259,62 @@ class LadaModel(nn.Module):
         if self._channels_last:
             pixels = pixels.contiguous(memory_format=torch.channels_last)
         return self.clip.encode_image(pixels)
+
+    @torch.no_grad()
+    def trunk_image_features(self, pixels: torch.Tensor) -> torch.Tensor:  # (B, 3, S, S) -> (B, F)
+        """The image trunk's pooled output before the projection: what the feature cache stores
+        (``lada features``). Only for a frozen trunk, whose output is a function of the frame."""
+        if "image" not in self.frozen_trunks():
+            raise ValueError("trunk_image_features needs a frozen image trunk (model.freeze: towers)")
+        was = self.clip.visual.trunk.training
+        self.clip.visual.trunk.eval()
+        try:
+            return self.clip.visual.trunk(pixels)
+        finally:
+            self.clip.visual.trunk.train(was)
+
+    @property
+    def trunk_feature_dim(self) -> int | None:
+        """F of :meth:`trunk_image_features` (None for a model of one piece)."""
+        return int(self.clip.visual.trunk.num_features) if self.towers is not None else None
+
+    def image_features(self, x: torch.Tensor) -> torch.Tensor:
+        """uint8 frames (B, H, W, 3) or cached trunk features float (B, F) -> (B, E).
+
+        The two are the same function of a frame when the image trunk is frozen: the cache holds
+        ``trunk_image_features(preprocess(frame))`` and only the projection head runs here."""
+        if x.dtype == torch.uint8:
+            return self.encode_image(self.preprocess(x))
+        if x.ndim != 2 or self.towers is None or x.shape[1] != self.trunk_feature_dim:
+            raise ValueError(f"image features must be cached trunk features (B, {self.trunk_feature_dim}) "
+                             f"of {self.cfg.clip_model}, got {x.dtype} {tuple(x.shape)}")
+        return self.clip.visual.head(x.to(self._mean.dtype))
+
+    def embed_texts(self, texts: list[str], trim: bool = False) -> torch.Tensor:   # B strings -> (B, E)
+        """The text tower's features of B strings. With a frozen text trunk each distinct string's
+        pooled output is computed once per process (alone, so it does not depend on what it was
+        batched with) and kept: training re-reads the same few instructions and a few hundred
+        primitive descriptions every step, so a step then costs only the projection."""
+        if "text" not in self.frozen_trunks():
+            return self.encode_text(self.tokenize(texts), trim=trim)
+        memo, enc = self._pooled_text, self.clip.text
+        todo = [t for t in dict.fromkeys(texts) if t not in memo]
+        if todo:
+            with torch.no_grad():
+                was = enc.transformer.training
+                enc.transformer.eval()
+                try:
+                    for t in todo:
+                        ids = self.tokenize([t])
+                        mask = (ids != enc.config.pad_token_id).long()
+                        memo[t] = enc.pooler(enc.transformer(input_ids=ids, attention_mask=mask), mask)[0]
+                finally:
+                    enc.transformer.train(was)
+        return enc.proj(torch.stack([memo[t] for t in texts]))
+
+    def embed(self, images: torch.Tensor, texts: list[str]) -> torch.Tensor:
+        """A = MLP(FiLM(f_v(V), f_l(L))) from frames or cached features and B strings -> (B, E)."""
+        return self.adapter(self.fuse(self.image_features(images), self.embed_texts(texts)))
 
     def encode_text(self, tokens: torch.Tensor, trim: bool = False) -> torch.Tensor:   # (B, L) -> (B, E)
         """A batch repeats a few instructions (a default LIBERO batch of 32 holds ~8), and each
@@ -235,7 +359,7 @@ class LadaModel(nn.Module):
         encoded once per call and the rows are gathered back. ``trim``: see :meth:`encode_text`."""
         uniq: dict[str, int] = {}
         index = torch.tensor([uniq.setdefault(d, len(uniq)) for d in descriptions], device=self._mean.device)
-        return self.encode_text(self.tokenize(list(uniq)), trim=trim)[index]
+        return self.embed_texts(list(uniq), trim=trim)[index]
 
     def fuse(self, v: torch.Tensor, l: torch.Tensor) -> torch.Tensor:
         """FiLM of the standardised image feature by the instruction feature -> (B, E).

@@ -4,8 +4,10 @@
 environment units (robosuite OSC_POSE, gripper binarised to ±1) or canonical units, and
 ``predict_batch(images, instructions) -> (B, K, 7)``: B independent queries in one forward pass
 (what the batched evaluator calls; a policy exposing it keeps no per-episode state).
-``ClipRtPolicy``: the CLIP-RT* baseline: the best of the 50 language motions, decoded to one
-action; it remembers its last gripper command (arm motions keep the gripper), cleared by ``reset``.
+``ClipRtPolicy``: the CLIP-RT* baseline: the best phrase of each group of its vocabulary (one per
+arm axis, one for the gripper; the checkpoint's ``clip_rt_vocabulary``), summed into one action;
+the gripper is opened or closed at every step. It records its last gripper command (``gripper``,
+cleared by ``reset``); decoding never reads it.
 Both apply the evaluation-time centre crop matching the training augmentation.
 """
 
@@ -117,22 +119,23 @@ class LadaPolicy:
 class ClipRtPolicy:
     """The CLIP-RT* baseline: one decoded motion per query, returned as ``(repeat, 7)``.
 
-    Stateful: it remembers its last gripper command (arm motions keep the gripper), so one
-    instance serves one episode at a time. For E envs in lockstep, :meth:`fork` gives siblings
-    that share the model, the class-text matrix and the instruction cache but keep their own
-    gripper, and :meth:`predict_siblings` answers several siblings' queries with one image-tower
-    forward (the evaluator's ``lada.sim.pool.Runner`` does both)."""
+    Each query's action depends on its observation only (every group, the gripper's too, is
+    decided from scratch); ``gripper`` records the last command, per episode. For E envs in
+    lockstep, :meth:`fork` gives siblings that share the model, the phrase-feature matrix and the
+    instruction cache but keep their own record, and :meth:`predict_siblings` answers several
+    siblings' queries with one image-tower forward (the evaluator's ``lada.sim.pool.Runner`` does both)."""
 
     TEXT_CACHE_SIZE = 4096                          # distinct instruction strings kept, then cleared
 
     def __init__(self, model: Any, crop_scale: float, action_space: str = "osc_pose", repeat: int = 1,
-                 device: str = "cpu") -> None:
+                 device: str = "cpu", *, vocabulary: Any) -> None:
         if action_space not in ACTION_SPACES or repeat < 1:
             raise ValueError(f"need action_space in {ACTION_SPACES} and repeat >= 1, got {action_space!r}, {repeat}")
-        from lada.baselines.clip_rt import PHRASES
         self.model, self.crop_scale, self.action_space, self.repeat, self.device = model, crop_scale, action_space, repeat, device
-        with torch.no_grad():
-            self.class_text = torch.nn.functional.normalize(model.encode_descriptions(list(PHRASES), trim=True).float(), dim=-1)
+        self.vocabulary = vocabulary                # lada.baselines.clip_rt.Vocabulary: the training run's
+        with torch.no_grad():                       # (P, E) phrase features, in the vocabulary's id order
+            self.class_text = torch.nn.functional.normalize(
+                model.encode_descriptions(list(vocabulary.phrases), trim=True).float(), dim=-1)
         # instruction -> (1, E) feature of its prompted text, shared with every fork (see _text)
         self.text_cache: dict[str, torch.Tensor] = {}
         self.family = object()      # shared with every fork: predict_siblings' check, the evaluator's group key
@@ -141,14 +144,18 @@ class ClipRtPolicy:
     @classmethod
     def from_checkpoint(cls, path: str | Path, action_space: str = "osc_pose", repeat: int = 1,
                         device: str = "cpu") -> "ClipRtPolicy":
+        from lada.baselines.clip_rt import Vocabulary
         model, ck, crop = build_model(path, device)
         if not _trained_for(ck, cls):
             raise ValueError(f"{path}: ClipRtPolicy needs a CLIP-RT* checkpoint (kind {ck['kind']!r}, "
                              f"objective {trained_name(ck)!r})")
-        return cls(model, crop, action_space, repeat, device)
+        if not ck.get("clip_rt_vocabulary"):
+            raise ValueError(f"{path}: a CLIP-RT* checkpoint without 'clip_rt_vocabulary' (written before "
+                             f"the per-group vocabulary): train it again")
+        return cls(model, crop, action_space, repeat, device, vocabulary=Vocabulary.from_dict(ck["clip_rt_vocabulary"]))
 
     def reset(self) -> None:
-        self.gripper = 0.0                          # canonical: episodes start open
+        self.gripper = 0.0                          # canonical: episodes start open (a record only)
 
     def fork(self) -> "ClipRtPolicy":
         """A sibling for another env slot: the same model, class texts and instruction cache (no
@@ -179,21 +186,20 @@ class ClipRtPolicy:
         return feat
 
     def _classes(self, pixels: torch.Tensor, instructions: list[str]) -> np.ndarray:
-        """(B, H, W, 3) uint8 tensor, B instructions -> (B,) motion class ids: one image-tower
-        forward, each row's text feature from the cache."""
+        """(B, H, W, 3) uint8 tensor, B instructions -> (B, 7) phrase ids, the best of each group:
+        one image-tower forward, each row's text feature from the cache."""
         from lada.baselines.clip_rt import context
         from lada.train.augment import center_crop
         m = self.model
         v = m.encode_image(m.preprocess(center_crop(pixels, self.crop_scale)))
         ctx = context(v, torch.cat([self._text(s) for s in instructions])).float()
-        return (torch.nn.functional.normalize(ctx, dim=-1) @ self.class_text.T).argmax(1).cpu().numpy()
+        return self.vocabulary.best(torch.nn.functional.normalize(ctx, dim=-1) @ self.class_text.T)
 
     @torch.no_grad()
     def predict(self, image: np.ndarray, instruction: str) -> np.ndarray:
         """(H, W, 3) uint8, str -> (repeat, 7) float32 actions in ``action_space`` units."""
-        from lada.baselines.clip_rt import decode
         cls = self._classes(_image_batch(image, self.device), [instruction])
-        a = decode(cls, np.array([self.gripper]))                           # (1, 7) canonical
+        a = self.vocabulary.decode(cls)                                     # (1, 7) canonical
         self.gripper = float(a[0, 6])
         return _to_space(np.repeat(a, self.repeat, axis=0), self.action_space)
 
@@ -203,19 +209,18 @@ class ClipRtPolicy:
         """B siblings (this policy's forks, this one included or not, each at most once), (B, H, W, 3)
         uint8, B instructions -> (B, repeat, 7) float32: row i is ``siblings[i].predict(images[i],
         instructions[i])`` (up to the image tower's float rounding at batch B), in one image-tower
-        forward (batch 4 costs ~2x batch 1, not 4x). Each row decodes with its own sibling's
-        gripper and updates it; nothing is updated when the call raises, so the caller may then ask
-        each row on its own."""
-        from lada.baselines.clip_rt import decode
+        forward (batch 4 costs ~2x batch 1, not 4x). Each row's gripper command is recorded in its
+        own sibling; nothing is updated when the call raises, so the caller may then ask each row
+        on its own."""
         siblings, instructions = list(siblings), list(instructions)
         if len(siblings) != len(instructions):
             raise ValueError(f"{len(siblings)} siblings for {len(instructions)} instructions")
         if len({id(p) for p in siblings}) != len(siblings):
-            raise ValueError("a sibling appears twice: its second query depends on its first's gripper")
+            raise ValueError("a sibling appears twice: one episode asks once a step")
         if any(getattr(p, "family", None) is not self.family for p in siblings):
             raise ValueError("predict_siblings needs forks of this policy (or the policy it was forked from)")
         cls = self._classes(_image_stack(images, len(instructions), self.device), instructions)
-        a = decode(cls, np.array([p.gripper for p in siblings]))            # (B, 7) canonical
+        a = self.vocabulary.decode(cls)                                     # (B, 7) canonical
         out = _to_space(np.repeat(a[:, None, :], self.repeat, axis=1), self.action_space)
         for p, g in zip(siblings, a[:, 6]):
             p.gripper = float(g)

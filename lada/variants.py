@@ -5,8 +5,9 @@ Four variants (``PretrainConfig.variant``, the ``<variant>`` of every run folder
 * ``lada``    the full method: soft contrastive labels S, adaptive loss weights (paper §3.3)
 * ``no_scl``  "w/o SCL": hard targets (1 only where all three primitives match)
 * ``no_aw``   "w/o AW": fixed loss weights (``PretrainConfig.fixed_weights``)
-* ``clip_rt`` "CLIP-RT*": the baseline, with its own objective (sigmoid BCE of the context against
-  the 50 language motions), its published prompt and its own policy class
+* ``clip_rt`` "CLIP-RT*": the baseline, with its own objective (multi-positive sigmoid BCE of the
+  context against a vocabulary of language motions fitted to the training actions, one group per
+  axis and one for the gripper: ``lada.baselines.clip_rt``), its published prompt and its own policy class
 
 The three LaDA variants share one :class:`Family` (embedding, fine-tuning objective, policy class,
 freeze rules); CLIP-RT* is a family of its own. Code elsewhere asks a :class:`Variant` or
@@ -38,13 +39,13 @@ def _clip_rt_prompt(instructions: list[str]) -> list[str]:
 
 def _action_embedding(model: Any, images: Any, texts: list[str]) -> Any:
     """LaDA's action embedding A: the instruction-conditioned (FiLM) image features through the adapter."""
-    return model.action_embedding(model.preprocess(images), model.tokenize(texts))
+    return model.embed(images, texts)
 
 
 def _clip_rt_context(model: Any, images: Any, texts: list[str]) -> Any:
     """CLIP-RT*'s context ``normalize(v) + normalize(l)``: no FiLM, adapter or heads."""
     from lada.baselines.clip_rt import context
-    return context(model.encode_image(model.preprocess(images)), model.encode_text(model.tokenize(texts), trim=True))
+    return context(model.image_features(images), model.embed_texts(texts, trim=True))
 
 
 def _import(path: str) -> Any:
@@ -64,9 +65,9 @@ class Family:
 
     name: str
     finetune_objective: str             # FinetuneConfig.objective; a fine-tuning checkpoint's "objective_name"
-    motion_classes: bool                # trains / predicts CLIP-RT*'s 50 motion classes (sigmoid BCE): no L_IL, no L1 head
+    motion_classes: bool                # trains / predicts CLIP-RT*'s per-group motion phrases (sigmoid BCE): no L_IL, no L1 head
     prompt: Callable[[list[str]], list[str]]                # instructions -> the texts the text tower encodes
-    embedding: Callable[[Any, Any, list[str]], Any]         # (model, uint8 images, texts) -> (n, E)
+    embedding: Callable[[Any, Any, list[str]], Any]         # (model, uint8 images or cached features, texts) -> (n, E)
     policy: str                         # "module:Class" of the evaluation / serving policy
     pretrain_frozen: tuple[str, ...]    # parameter-name prefixes of the model that pretraining freezes
     finetune_frozen: tuple[str, ...]    # ... and that fine-tuning freezes
@@ -74,8 +75,9 @@ class Family:
     @property
     def batch_extras(self) -> tuple[str, ...]:
         """Batch keys the collate function must add beyond the dataset's items (from the items'
-        ``prev_gripper``): CLIP-RT*'s class id of each sample's action."""
-        return ("motion_class",) if self.motion_classes else ()
+        actions and ``prev_gripper``): CLIP-RT*'s (n, 7) phrase ids of each sample's action, one per
+        group, and whether the sample is trained on (not an OFT no-op frame)."""
+        return ("motion_class", "motion_keep") if self.motion_classes else ()
 
     @property
     def finetune_term(self) -> str:

@@ -6,7 +6,7 @@
 # Overlay keys: `key: v` overrides a key of params.yaml (mappings merge key by key, anything else
 # replaces), `+key: v` adds a key params.yaml lacks, `~key:` removes one.
 profile: paper (ViT-L/14, OXE, 50 trials)
-model: {clip_model: ViT-L-14, pretrained: checkpoints/open_clip_ViT-L-14-openai.pt}
+model: {clip_model: ViT-L-14, pretrained: checkpoints/open_clip_ViT-L-14-openai.pt, freeze: none}
 render:                          # robosuite's defaults: reflections, multisampling, full meshes
   reflections: true
   multisample: true
@@ -49,6 +49,8 @@ datasets:                        # LIBERO from OpenVLA's no-noops RLDS; pretrain
   +CubeInBox: {source: data/demos/CubeInBox/CubeInBox/1.0.0, entry: mimicgen_sim}   # the twin's (params/twin.yaml)
 ingest: {image_size: 224}        # frames resized to CLIP's 224² input at ingest
 pretrain:
+  feature_root: null             # ViT-L/14 trains end to end (model.freeze: none)
+  augment: {enabled: true}       # OpenVLA's image augmentation, as its fine-tuning
   ~threads:                      # the code's default (lada.train.config: 1 CPU thread a process)
   ~soft_weights:                 # the code's default (1, 1, 1): docs/contrastive.md
   sources:                       # the OXE corpus instead of libero_90 + MimicGen demonstrations
@@ -89,6 +91,8 @@ finetune:
   optim: {lr: 0.0001, warmup_steps: 1000}
   normalization: q01_q99         # OpenVLA's action normalization (1st-99th percentile)
   augment: {enabled: true}       # OpenVLA's image augmentation
+  freeze: none                   # the paper fine-tunes the CLIP towers too: no feature cache
+  feature_root: null
   benchmarks:
     libero:                      # all four suites' demonstrations, every task (no held-out instruction)
       ~steps:

@@ -38,6 +38,10 @@ def fit_report(checkpoint: str | Path, batches: int = 0, batch_size: int | None 
     # the objective's own state (CLIP-RT*'s logit scale and bias), restored as the training loop's
     # resume does: strictly, with the model's weights under their "model." prefix
     objective.load_state_dict({**{f"model.{k}": v for k, v in ck["model"].items()}, **ck["objective"]})
+    if objective.family.motion_classes:      # CLIP-RT* decodes with the vocabulary its run fitted
+        from lada.baselines.clip_rt import Vocabulary
+        from lada.train.objectives import set_vocabulary
+        set_vocabulary(objective, Vocabulary.from_dict(ck["clip_rt_vocabulary"]))
     norm = ActionNormalizer(ck["action_stats"], ck["normalization"])
     train, heldout = build_datasets(cfg, model.image_size, D.init("cpu"))
     size = batch_size or cfg.batch_size

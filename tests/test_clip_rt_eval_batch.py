@@ -1,6 +1,6 @@
 """CLIP-RT*'s cheaper closed-loop evaluation: the instruction feature is cached (queries stay
 bit-identical), and the E lockstep envs of an evaluator worker get forks of one ClipRtPolicy whose
-queries are answered by one image-tower forward, each row with its own fork's gripper.
+queries are answered by one image-tower forward, each row recording its own fork's gripper command.
 
 No simulator: a tiny random model, and for the evaluator path a fake env."""
 
@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 
 from lada.actions import canonical_to_osc
-from lada.baselines.clip_rt import CLOSE, OPEN, context, decode, prompted
+from lada.baselines.clip_rt import Vocabulary, context, prompted
 from lada.policy import ClipRtPolicy
 from lada.sim import pool
 from lada.sim.base import EvalProtocol, TaskSpec
@@ -21,7 +21,12 @@ from lada.train.augment import center_crop
 torch.set_num_threads(1)
 S = 64                                   # image side
 CROP = 0.9
-FORWARD_5CM, BACKWARD_5CM = 5, 2         # class ids: x axis, bins of -20 -10 -5 -1 1 5 10 20 cm
+# x moves by -5, -2, 0, 2 or 5 cm; y, z and yaw have three values, roll and pitch none
+VOCAB = Vocabulary(((-0.05, -0.02, 0.0, 0.02, 0.05), (-0.01, 0.0, 0.01), (-0.01, 0.0, 0.01), (0.0,), (0.0,),
+                    (-0.1, 0.0, 0.1)))
+BACKWARD_5CM, X_STILL, FORWARD_5CM = 0, 2, 4                  # phrase ids of the x group
+OPEN, CLOSE = VOCAB.open_id, VOCAB.close_id
+_STILL = [sl.start + VOCAB.values[g].index(0.0) for g, sl in enumerate(VOCAB.ids[:6])]
 
 
 @pytest.fixture(scope="module")
@@ -38,32 +43,40 @@ def _image(f: np.ndarray) -> np.ndarray:
 _yy, _xx = np.mgrid[:S, :S]
 REFS = [_image(np.zeros((S, S))), _image(np.full((S, S), 255)), _image(((_xx // 8 + _yy // 8) % 2) * 255),
         np.random.default_rng(0).integers(0, 256, (S, S, 3), dtype=np.uint8)]
-REF_CLASSES = [FORWARD_5CM, CLOSE, OPEN, BACKWARD_5CM]
+# each reference image's phrases: x motion and gripper command; every other axis still
+REF_CLASSES = [np.array([x, *_STILL[1:], g]) for x, g in
+               ((FORWARD_5CM, OPEN), (X_STILL, CLOSE), (X_STILL, OPEN), (BACKWARD_5CM, CLOSE))]
 INSTRUCTIONS = ["open the top drawer", "pick up the bowl", "put the cup on the plate"]
 
 
 def _keyed_class_text(policy: ClipRtPolicy, instructions: list[str]) -> torch.Tensor:
-    """(50, E) class texts under which ``REFS[j]`` decodes to ``REF_CLASSES[j]`` whatever the
+    """(P, E) phrase features under which ``REFS[j]`` decodes to ``REF_CLASSES[j]`` whatever the
     instruction: a random tiny model's image features barely move between images (cos > 0.99) and
-    its own class texts pick a class by instruction only, so a test could not tell images apart.
-    Row ``REF_CLASSES[j]`` is image j's feature with the mean image feature and the instructions'
-    text features projected out (then, by Cauchy-Schwarz, image j scores highest on its own row);
-    the other rows are zero."""
+    its own phrase features pick phrases by instruction only, so a test could not tell images
+    apart. The rows W solve ``v_j · w_p = [p among REF_CLASSES[j]]`` for the 4 images' features and
+    ``t_i · w_p = 0`` for the instructions' text features (linearly independent: an exact solution
+    in float64), so in every group image j's own phrase scores 1/|ctx| and every other 0."""
     m = policy.model
     with torch.no_grad():
-        v = F.normalize(m.encode_image(m.preprocess(center_crop(torch.from_numpy(np.stack(REFS)), CROP))).float(), dim=-1)
-        text = F.normalize(torch.cat([policy._text(s) for s in instructions]).float(), dim=-1)
-    q = torch.linalg.qr(torch.cat([v.mean(0, keepdim=True), text]).T).Q                 # (E, 1 + n)
-    rows = torch.zeros(50, v.shape[1])
-    rows[REF_CLASSES] = F.normalize(v - (v @ q) @ q.T, dim=-1)
-    return rows
+        v = F.normalize(m.encode_image(m.preprocess(center_crop(torch.from_numpy(np.stack(REFS)), CROP))).double(), dim=-1)
+        text = F.normalize(torch.cat([policy._text(s) for s in instructions]).double(), dim=-1)
+    feats = torch.cat([v, text])                                                         # (4 + n, E)
+    want = torch.zeros(len(feats), VOCAB.size, dtype=torch.float64)
+    for j, ids in enumerate(REF_CLASSES):
+        want[j, torch.from_numpy(ids)] = 1.0
+    return torch.linalg.lstsq(feats, want).solution.T.float()                            # (P, E)
+
+
+def _policy(model, repeat: int = 1) -> ClipRtPolicy:
+    return ClipRtPolicy(model, CROP, repeat=repeat, vocabulary=VOCAB)
 
 
 def _keyed_policy(model, repeat: int = 1) -> ClipRtPolicy:
-    p = ClipRtPolicy(model, CROP, repeat=repeat)
+    p = _policy(model, repeat)
     p.class_text = _keyed_class_text(p, INSTRUCTIONS)
     for ref, cls in zip(REFS, REF_CLASSES):                 # the keying holds, or the tests mean nothing
-        assert [int(c) for c in p._classes(torch.from_numpy(ref)[None], INSTRUCTIONS[:1])] == [cls]
+        for s in INSTRUCTIONS:
+            assert p._classes(torch.from_numpy(ref)[None], [s])[0].tolist() == cls.tolist()
     return p
 
 
@@ -74,8 +87,8 @@ def _uncached_predict(p: ClipRtPolicy, image: np.ndarray, instruction: str) -> n
         x = center_crop(torch.from_numpy(image)[None], p.crop_scale)
         text = m.encode_text(m.tokenize(prompted([instruction])), trim=True)
         ctx = context(m.encode_image(m.preprocess(x)), text).float()
-        cls = (F.normalize(ctx, dim=-1) @ p.class_text.T).argmax(1).numpy()
-    a = decode(cls, np.array([p.gripper]))
+        cls = VOCAB.best(F.normalize(ctx, dim=-1) @ p.class_text.T)
+    a = VOCAB.decode(cls)
     p.gripper = float(a[0, 6])
     return canonical_to_osc(np.repeat(a, p.repeat, axis=0))
 
@@ -86,7 +99,7 @@ def test_cached_predict_is_bit_identical_to_the_uncached_one(model, monkeypatch)
     """Two instructions, asked in turns over several steps: every answer and every gripper equals
     the uncached computation's exactly, the cached feature is the tensor a fresh batch-of-one call
     computes, and the text tower runs once per instruction."""
-    cached, fresh = ClipRtPolicy(model, CROP), ClipRtPolicy(model, CROP)
+    cached, fresh = _policy(model), _policy(model)
     calls = []
     real = model.encode_text
     monkeypatch.setattr(model, "encode_text", lambda tokens, trim=False: (calls.append(len(tokens)),
@@ -106,7 +119,7 @@ def test_cached_predict_is_bit_identical_to_the_uncached_one(model, monkeypatch)
 
 
 def test_text_cache_is_bounded_and_stays_shared_with_forks(model):
-    p = ClipRtPolicy(model, CROP)
+    p = _policy(model)
     p.TEXT_CACHE_SIZE = 2
     f = p.fork()
     image = REFS[3]
@@ -118,7 +131,7 @@ def test_text_cache_is_bounded_and_stays_shared_with_forks(model):
 # ---- forks and their group prediction ----------------------------------------------------------
 
 def test_forks_share_the_model_and_keep_their_own_gripper(model):
-    p = ClipRtPolicy(model, CROP)
+    p = _policy(model)
     p.gripper = 1.0
     f = p.fork()
     assert f is not p and f.model is p.model and f.class_text is p.class_text and f.text_cache is p.text_cache
@@ -127,17 +140,19 @@ def test_forks_share_the_model_and_keep_their_own_gripper(model):
     f.gripper = g.gripper = 1.0
     f.reset()
     assert f.gripper == 0.0 and g.gripper == 1.0 and p.gripper == 1.0          # reset is per fork
-    assert ClipRtPolicy(model, CROP).family is not p.family
+    assert _policy(model).family is not p.family
+    assert f.vocabulary is p.vocabulary
 
 
 @pytest.mark.parametrize("keyed_by", ["image", "instruction"])
 def test_predict_siblings_rows_are_each_forks_own_predict(model, keyed_by):
-    """3 forks, different images, instructions and grippers, one image-tower forward: each row has
-    the class and the actions its fork's own ``predict`` gives, and each fork's gripper moves as
-    its own ``predict`` would move it. ``image``: class texts keyed to the images (close from
-    open, then a forward and a backward motion, each keeping its own closed gripper); ``instruction``: the
-    policy's own class texts, which a random model answers by instruction."""
-    p = _keyed_policy(model, repeat=2) if keyed_by == "image" else ClipRtPolicy(model, CROP, repeat=2)
+    """3 forks, different images, instructions and recorded grippers, one image-tower forward:
+    each row has the phrases and the actions its fork's own ``predict`` gives, and each fork
+    records the gripper command its own ``predict`` would. ``image``: phrase features keyed to the
+    images (close with the arm still, forward and open, backward and close: the command does not
+    depend on the fork's previous gripper); ``instruction``: the policy's own phrase features,
+    which a random model answers by instruction."""
+    p = _keyed_policy(model, repeat=2) if keyed_by == "image" else _policy(model, repeat=2)
     forks = [p.fork() for _ in range(3)]
     for f, g in zip(forks, (0.0, 1.0, 1.0)):
         f.gripper = g
@@ -153,25 +168,25 @@ def test_predict_siblings_rows_are_each_forks_own_predict(model, keyed_by):
     assert batch.shape == (3, 2, 7) and batch.dtype == np.float32
     with torch.no_grad():
         batch_cls = p._classes(torch.from_numpy(images), instructions)
-        alone_cls = [int(p._classes(torch.from_numpy(images[i])[None], [instructions[i]])[0]) for i in range(3)]
+        alone_cls = [p._classes(torch.from_numpy(images[i])[None], [instructions[i]])[0].tolist() for i in range(3)]
     assert batch_cls.tolist() == alone_cls
     if keyed_by == "image":
-        assert alone_cls == [CLOSE, FORWARD_5CM, BACKWARD_5CM]
+        assert alone_cls == [REF_CLASSES[k].tolist() for k in (1, 0, 3)]
     else:
-        assert len(set(alone_cls)) > 1                 # the instructions do lead to different motions
+        assert len({tuple(c) for c in alone_cls}) > 1  # the instructions do lead to different motions
     for i in range(3):
         np.testing.assert_allclose(batch[i], expected[i], atol=1e-6)
         assert forks[i].gripper == refs[i].gripper
     if keyed_by == "image":
-        assert [f.gripper for f in forks] == [1.0, 1.0, 1.0]
-        assert batch[:, 0, 6].tolist() == [1.0, 1.0, 1.0]                  # OSC gripper: +1 closed
-        assert batch[1, 0, 0] > 0 > batch[2, 0, 0]                          # forward, backward
+        assert [f.gripper for f in forks] == [1.0, 0.0, 1.0]               # fork 1 opens from closed
+        assert batch[:, 0, 6].tolist() == [1.0, -1.0, 1.0]                 # OSC gripper: +1 closed
+        assert batch[1, 0, 0] == 1.0 and batch[2, 0, 0] == -1.0 and batch[0, 0, 0] == 0.0   # 5 cm = full scale
     assert p.gripper == 0.0                            # not among the siblings asked: untouched
 
 
 def test_predict_siblings_refuses_strangers_and_repeats_and_changes_nothing_when_it_raises(model):
-    p = ClipRtPolicy(model, CROP)
-    f, stranger = p.fork(), ClipRtPolicy(model, CROP)
+    p = _policy(model)
+    f, stranger = p.fork(), _policy(model)
     f.gripper = p.gripper = 1.0
     images = np.stack(REFS[:2])
     for siblings, match in (([p, stranger], "forks"), ([f, f], "twice"), ([p], "siblings for")):

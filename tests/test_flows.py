@@ -232,11 +232,12 @@ def test_real_dvc_yaml_defines_every_stage_of_the_default_ablation_sweep():
     pairs = len(params["variants"]) + len(params["mimicgen_variants"])
     assert len(names) == len(params["variants"]) + 2 * pairs
     assert [n for n in names if n not in stages] == []
-    assert upstream(stages, "finetune@clip_rt-mimicgen") == {"pretrain@clip_rt", "label"}
+    features = {f"features@{d}" for d in params["datasets"]}     # the trunk's feature cache
+    assert upstream(stages, "finetune@clip_rt-mimicgen") == {"pretrain@clip_rt", "label"} | features
     assert "finetune@no_aw-mimicgen" not in stages and "eval_mimicgen@no_aw" not in stages    # LIBERO-only ablation
     # one study stage per variant writes its seven fine-tunes, which the study evaluations read
     assert len([o for o in stages["finetune_study@lada"].outs if o.path.startswith("models/finetune/lada-")]) == 7
-    assert upstream(stages, "finetune_study@lada") == {"pretrain@lada", "label"}
+    assert upstream(stages, "finetune_study@lada") == {"pretrain@lada", "label"} | features
     assert upstream(stages, "eval_generalization@lada") == {"finetune_study@lada"}
     assert upstream(stages, "mimicgen_multitask@clip_rt") == {"finetune_study@clip_rt", "eval_mimicgen@clip_rt"}
     # naming a variant the DAG does not evaluate on MimicGen plans a stage that does not exist: the flow refuses it
@@ -286,6 +287,7 @@ STAGE_CODE = {
     "demos": ["lada/sim/demos.py", "pipeline/stages/demos.py"],
     "ingest": ["lada/data/ingest.py", "pipeline/stages/data.py"],
     "label": ["lada/data/label.py", "pipeline/stages/data.py"],
+    "features": ["lada/data/features.py", "pipeline/stages/features.py"],
     "pretrain": ["lada/train/pretraining.py", "pipeline/stages/train.py"],
     "finetune": ["lada/train/finetuning.py", "pipeline/stages/train.py"],
     "finetune_study": ["lada/train/finetuning.py", "pipeline/stages/train.py"],

@@ -119,9 +119,10 @@ def test_heads_see_standardised_embeddings(tiny_model):
 def test_trimmed_text_encoding_is_the_full_context_function_with_its_gradients(tiny_model):
     """``encode_text(trim=True)`` runs the tower on the positions up to the batch's last
     end-of-text token only: features and every parameter gradient match the full context."""
-    from lada.baselines.clip_rt import PHRASES, prompted
+    from lada.baselines.clip_rt import Vocabulary, prompted
     m = copy.deepcopy(tiny_model).train()
-    texts = list(PHRASES[:20]) + prompted(["pick up the black bowl and place it on the plate"])
+    vocab = Vocabulary(((-0.02, 0.0, 0.013), (0.0, 0.004), (-0.011, 0.0), (0.0,), (0.0,), (-0.5, 0.0, 0.087)))
+    texts = vocab.phrases + prompted(["pick up the black bowl and place it on the plate"])
     tokens = m.tokenize(texts)
     eot = int(tokens.argmax(-1).max())
     assert eot + 1 < tokens.shape[1]                          # there is padding to drop

@@ -64,18 +64,29 @@ def test_lada_policy_from_checkpoint_reproduces_the_writer(tmp_path, monkeypatch
 
 def test_clip_rt_policy_from_checkpoint_reproduces_the_writer(tmp_path, monkeypatch):
     writer = _train(tmp_path, monkeypatch, "clip_rt").eval()
-    from lada.baselines.clip_rt import PHRASES, decode
+    from lada.baselines.clip_rt import Vocabulary
+    vocab = writer.vocabulary
+    assert vocab is not None and Vocabulary.from_dict(torch.load(tmp_path / "model.pt", weights_only=True)[
+        "clip_rt_vocabulary"]) == vocab
     image = np.random.default_rng(1).integers(0, 256, (64, 64, 3), dtype=np.uint8)
     from lada.train.augment import center_crop
     with torch.no_grad():
         x = center_crop(torch.from_numpy(image)[None], 0.9)
         ctx = writer.embed(x, ["pick up the red block"])
-        cls = writer.clip_rt.predict(ctx, writer.model.encode_descriptions(list(PHRASES))).numpy()
-    expected = canonical_to_osc(decode(cls, np.zeros(1)))
+        cls = writer.clip_rt.predict(ctx, writer.model.encode_descriptions(vocab.phrases, trim=True), vocab)
+    expected = canonical_to_osc(vocab.decode(cls))
     policy = load_policy(tmp_path / "model.pt")
-    assert isinstance(policy, ClipRtPolicy) and isinstance(policy, Policy)
+    assert isinstance(policy, ClipRtPolicy) and isinstance(policy, Policy) and policy.vocabulary == vocab
     got = policy.predict(image, "pick up the red block")
     np.testing.assert_allclose(got, expected, atol=1e-6)
     assert got.shape == (1, 7)
+    # the gripper is decided every step: a second query of the same frame answers the same
+    np.testing.assert_array_equal(policy.predict(image, "pick up the red block"), got)
+    # a checkpoint without the vocabulary (the 50-class CLIP-RT*'s) is refused, naming why
+    ck = torch.load(tmp_path / "model.pt", weights_only=True)
+    ck.pop("clip_rt_vocabulary")
+    torch.save(ck, tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="clip_rt_vocabulary"):
+        ClipRtPolicy.from_checkpoint(tmp_path / "old.pt")
     with pytest.raises(ValueError, match="L1 fine-tuning checkpoint"):
         LadaPolicy.from_checkpoint(tmp_path / "model.pt")

@@ -207,7 +207,7 @@ def test_metadata_describes_the_checkpoint_and_the_action_convention(checkpoints
     assert m["max_batch"] == 8 and m["max_wait_ms"] == 5.0 and m["max_message_bytes"] == 16 << 20
     with running(checkpoints["clip_rt"]) as (server, url), PolicyClient(url) as client:
         m = client.metadata
-    assert (m["variant"], m["policy"], m["stateful"], m["chunk"]) == ("clip_rt", "ClipRtPolicy", True, 1)
+    assert (m["variant"], m["policy"], m["stateful"], m["chunk"]) == ("clip_rt", "ClipRtPolicy", False, 1)
 
 
 def _good():

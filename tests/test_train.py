@@ -35,7 +35,13 @@ def test_one_step_of_each_variant_reaches_every_trainable_parameter(variant):
     cfg = PretrainConfig(variant=variant, **TINY)
     obj = PretrainObjective(LadaModel(cfg.model, cfg.spec()), cfg)
     ds = PretrainItems(8)
-    batch = _collate([ds[i] for i in range(8)], motion=variant == "clip_rt")
+    vocab = None
+    if variant == "clip_rt":
+        from lada.train.clip_rt_vocab import fit_training_vocabulary
+        from lada.train.objectives import set_vocabulary
+        vocab = fit_training_vocabulary(ds, None, 0.0)
+        set_vocabulary(obj, vocab)
+    batch = _collate([ds[i] for i in range(8)], motion=vocab)
     images = augment(batch["image"], cfg.augment, torch.Generator().manual_seed(0))
     opt = torch.optim.SGD([p for p in obj.parameters() if p.requires_grad], lr=0.1)
     # Two steps: the ModifiedResNet tower zero-initialises the last BatchNorm scale of each
@@ -109,11 +115,22 @@ def test_heldout_balanced_accuracy_scores_a_constant_predictor_at_chance(tmp_pat
     assert len(np.unique(held.ids["translation"])) > 1            # the check is not vacuous
 
 
-def test_clip_rt_pretrain_reports_class_and_primitive_accuracy(tmp_path):
-    m = pretrain(PretrainConfig(variant="clip_rt", steps=1, **TINY), tmp_path, train_data=PretrainItems(16),
-                 heldout_data=PretrainItems(8, seed=1))
-    assert 0 <= m["heldout"]["class_accuracy"] <= 1 and set(m["heldout"]["primitive_accuracy"]) == {
-        "translation", "rotation", "gripper"}
+def test_clip_rt_pretrain_reports_group_and_primitive_accuracy(tmp_path):
+    from lada.baselines.clip_rt import GROUPS, Vocabulary, is_noop
+    from lada.train.clip_rt_vocab import fit_training_vocabulary
+    train, held = PretrainItems(16), PretrainItems(8, seed=1)
+    m = pretrain(PretrainConfig(variant="clip_rt", steps=1, **TINY), tmp_path, train_data=train, heldout_data=held)
+    h = m["heldout"]
+    assert 0 <= h["class_accuracy"] <= 1 and set(h["primitive_accuracy"]) == {"translation", "rotation", "gripper"}
+    g = h["motion_groups"]
+    assert g["frames"] == int((~is_noop(held.actions, held.prev)).sum()) > 0
+    assert set(g["group_accuracy"]) == set(GROUPS) and all(0 <= x <= 1 for x in g["group_accuracy"].values())
+    assert g["gripper_accuracy"] == g["group_accuracy"]["gripper"]
+    closed = (held.actions[~is_noop(held.actions, held.prev), 6] > 0.5).mean()
+    assert g["group_majority"]["gripper"] == pytest.approx(max(closed, 1 - closed))
+    # the vocabulary the run fitted to its training items is the checkpoint's
+    ck = torch.load(tmp_path / "model.pt", weights_only=True)
+    assert Vocabulary.from_dict(ck["clip_rt_vocabulary"]) == fit_training_vocabulary(train, None, 0.0)
 
 
 def test_nonfinite_loss_stops_before_the_optimizer_step(tmp_path):

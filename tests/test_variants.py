@@ -175,7 +175,13 @@ def test_each_variant_builds_its_objective_and_policy_class(name, monkeypatch):
     real = obj.model.tokenize
     monkeypatch.setattr(obj.model, "tokenize", lambda texts: (seen.append(list(texts)), real(texts))[1])
     ds = PretrainItems(8)
-    batch = _collate([ds[i] for i in range(8)], motion="motion_class" in v.family.batch_extras)
+    vocab = None
+    if v.family.motion_classes:
+        from lada.train.clip_rt_vocab import fit_training_vocabulary
+        from lada.train.objectives import set_vocabulary
+        vocab = fit_training_vocabulary(ds, None, 0.0)
+        set_vocabulary(obj, vocab)
+    batch = _collate([ds[i] for i in range(8)], motion=vocab)
     with torch.no_grad():
         terms = obj(batch["image"], batch)
     bare = list(batch["instruction"])
@@ -185,7 +191,8 @@ def test_each_variant_builds_its_objective_and_policy_class(name, monkeypatch):
 
     # its loss: CLIP-RT*'s BCE over the batch extras, or LaDA's terms with the variant's targets
     if v.family.motion_classes:
-        assert v.family.batch_extras == ("motion_class",) and set(terms) == {"L_CL"}
+        assert v.family.batch_extras == ("motion_class", "motion_keep") and set(terms) == {"L_CL"}
+        assert batch["motion_class"].shape == (8, 7) and batch["motion_keep"].dtype == torch.bool
         assert LossWeighting(cfg)(0.3, 0.7) == (0.0, 1.0)
     else:
         assert v.family.batch_extras == () and "motion_class" not in batch
@@ -235,9 +242,14 @@ def test_checkpoints_saved_with_a_variant_name_load_with_their_policy(tmp_path):
     from lada.train import checkpoint as C
     for name in V.VARIANT_NAMES:
         cfg, obj = _pretrain_objective(name)
+        vocab = None
+        if V.get_variant(name).family.motion_classes:      # CLIP-RT* checkpoints carry their vocabulary
+            from lada.train.clip_rt_vocab import fit_training_vocabulary
+            vocab = fit_training_vocabulary(PretrainItems(8), None, 0.0).to_dict()
         path = C.save(tmp_path / f"{name}.pt", {"kind": "pretrain", "config": cfg.to_dict(), "step": 0,
                                                 "model": obj.model.state_dict(), "variant": name,
-                                                "primitive_spec": cfg.spec().to_dict(), "action_stats": None})
+                                                "primitive_spec": cfg.spec().to_dict(), "action_stats": None,
+                                                "clip_rt_vocabulary": vocab})
         ck = C.load(path)
         assert PretrainConfig.from_dict(ck["config"]) == cfg
         assert V.trained_name(ck) == name and V.checkpoint_family(ck) is V.get_variant(name).family

@@ -112,8 +112,9 @@ class _FrameStream(IterableDataset):
 
     def __init__(self, sources: dict[str, str], image_size: int, seed: int, split: str,
                  heldout_fraction: float, shuffle_buffer: int, rank: int, world_size: int,
-                 decode_cache_mb: float = 0.0) -> None:
+                 decode_cache_mb: float = 0.0, features: Any = None) -> None:
         super().__init__()
+        self.features = features        # a lada.data.features.FeatureCache: items carry trunk features
         if not sources:
             raise ValueError("sources must name at least one frames directory")
         if split not in SPLITS:
@@ -199,7 +200,9 @@ class _FrameStream(IterableDataset):
 
     def _finish(self, rec: dict) -> dict:
         rec = dict(rec)
-        rec["image"] = self._decode(rec["image"])
+        # cached trunk features (F,) float32 in place of the frame: the same function of the frame
+        # as the live trunk (lada.data.features), so the stream's order and content are unchanged
+        rec["image"] = self.features.get(rec["image"]) if self.features is not None else self._decode(rec["image"])
         return rec
 
     def _decode(self, data: bytes) -> torch.Tensor:
@@ -246,7 +249,8 @@ class _FrameStream(IterableDataset):
 class PretrainDataset(_FrameStream):
     """Labelled frames of a weighted mixture for pretraining.
 
-    Yields dicts: ``image`` uint8 (S, S, 3), ``instruction`` / ``description`` str,
+    Yields dicts: ``image`` uint8 (S, S, 3) (with ``features``: the cached trunk feature float32
+    (F,)), ``instruction`` / ``description`` str,
     ``translation`` / ``rotation`` / ``gripper`` int64 scalars, ``action`` float32 (7,) canonical,
     ``prev_gripper`` float32 scalar (previous step's canonical gripper, the current one at step 0).
 
@@ -261,9 +265,9 @@ class PretrainDataset(_FrameStream):
     def __init__(self, sources: dict[str, str], weights: dict[str, float] | None = None,
                  image_size: int = 128, seed: int = 0, shuffle_buffer: int = 2048,
                  split: str = "train", heldout_fraction: float = 0.05, rank: int = 0,
-                 world_size: int = 1, decode_cache_mb: float = 0.0) -> None:
+                 world_size: int = 1, decode_cache_mb: float = 0.0, features: Any = None) -> None:
         super().__init__(sources, image_size, seed, split, heldout_fraction, shuffle_buffer,
-                         rank, world_size, decode_cache_mb)
+                         rank, world_size, decode_cache_mb, features)
         if weights is not None:
             unknown = set(weights) - set(self.sources)
             missing = set(self.sources) - set(weights)
@@ -322,7 +326,7 @@ class PretrainDataset(_FrameStream):
 class FinetuneDataset(_FrameStream):
     """Frames with their next ``chunk`` actions for fine-tuning.
 
-    Yields ``image`` uint8 (S, S, 3), ``instruction`` str, ``actions`` float32 (K, 7) canonical
+    Yields ``image`` uint8 (S, S, 3) (or its cached trunk feature (F,)), ``instruction`` str, ``actions`` float32 (K, 7) canonical
     (this step's action and the next K-1; past the episode's end the last action repeats and
     ``mask`` bool (K,) is False). ``task_ratio`` keeps round(r·n) of an instruction's n training
     episodes, chosen by ``seed``; ``instructions`` keeps only those instructions.
@@ -334,9 +338,9 @@ class FinetuneDataset(_FrameStream):
                  split: str = "train", heldout_fraction: float = 0.05,
                  task_ratio: dict[str, float] | None = None, instructions: list[str] | None = None,
                  shuffle_buffer: int = 2048, rank: int = 0, world_size: int = 1,
-                 decode_cache_mb: float = 0.0) -> None:
+                 decode_cache_mb: float = 0.0, features: Any = None) -> None:
         super().__init__(sources, image_size, seed, split, heldout_fraction, shuffle_buffer,
-                         rank, world_size, decode_cache_mb)
+                         rank, world_size, decode_cache_mb, features)
         if chunk < 1:
             raise ValueError(f"chunk must be >= 1, got {chunk}")
         for instr, r in (task_ratio or {}).items():

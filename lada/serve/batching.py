@@ -2,8 +2,8 @@
 
 ``ServedPolicy.infer_batch(images, prompts, sessions)`` computes what ``policy.predict`` computes
 for each request, in one forward pass per image shape. A session is one connection's state:
-CLIP-RT* remembers its last gripper command (``ClipRtPolicy.gripper``), so every connection keeps
-its own, starting open as ``ClipRtPolicy.reset`` does; LaDA's queries depend on the observation only.
+CLIP-RT* records its last gripper command (``ClipRtPolicy.gripper``; its decoding never reads it),
+so every connection keeps its own, starting open as ``ClipRtPolicy.reset`` does.
 """
 
 from __future__ import annotations
@@ -73,13 +73,13 @@ class ServedPolicy:
         return _to_space(p.normalizer.unnormalize(y), p.action_space)
 
     def _clip_rt(self, batch: np.ndarray, texts: list[str], sessions: list[Session]) -> np.ndarray:
-        from lada.baselines.clip_rt import context, decode, prompted
+        from lada.baselines.clip_rt import context, prompted
         from lada.policy import _to_space
         p = self.policy
         m = p.model
         ctx = context(m.encode_image(self._pixels(batch)), m.encode_text(m.tokenize(prompted(texts)), trim=True)).float()
-        cls = (torch.nn.functional.normalize(ctx, dim=-1) @ p.class_text.T).argmax(1).cpu().numpy()
-        a = decode(cls, np.array([s.gripper for s in sessions]))           # (B, 7) canonical
+        cls = p.vocabulary.best(torch.nn.functional.normalize(ctx, dim=-1) @ p.class_text.T)   # (B, 7) phrase ids
+        a = p.vocabulary.decode(cls)                                        # (B, 7) canonical
         for s, g in zip(sessions, a[:, 6]):
             s.gripper = float(g)
         return _to_space(np.repeat(a[:, None, :], p.repeat, axis=1), p.action_space)

@@ -4,7 +4,7 @@
 then each binary message ``{"observation/image": (H, W, 3) uint8, "prompt": str}`` is answered with
 ``{"actions": (K, 7) float32, "server_timing": {"infer_ms", "queue_ms", "batch_size"}}``. A malformed
 request gets ``{"error": "<one line>"}`` and the connection stays open. ``{"reset": true}`` clears the
-connection's policy state (CLIP-RT*'s gripper) and is answered ``{"reset": true}``. ``GET /healthz``
+connection's policy state (CLIP-RT*'s record of its last gripper command) and is answered ``{"reset": true}``. ``GET /healthz``
 answers 200 once the policy is loaded (503 before; WebSocket upgrades are refused with 503 too).
 
 Requests from concurrent connections are micro-batched: the batcher takes the first waiting request,
@@ -107,7 +107,7 @@ def policy_metadata(checkpoint: str | Path, served: ServedPolicy, variant: str |
         "variant": variant,
         "benchmark": benchmark,
         "policy": "ClipRtPolicy" if served.is_clip_rt else "LadaPolicy",
-        "stateful": served.is_clip_rt,
+        "stateful": False,                  # no answer depends on earlier queries (CLIP-RT* decides its gripper each step)
         "action_space": space,
         "action_units": ACTION_SPACES[space],
         "gripper": ACTION_SPACES[space]["gripper"],

@@ -67,10 +67,10 @@ def augment(images: torch.Tensor, cfg: AugmentConfig, generator: torch.Generator
 
     ``global_rows = (start, total)``: these B images are rows ``start..start+B`` of a global batch
     of ``total`` (under DDP); the random parameters are those of a single process."""
+    if not cfg.enabled:          # the identity for any batch, cached trunk features (B, F) included
+        return images.clone()
     if images.dtype != torch.uint8 or images.ndim != 4 or images.shape[-1] != 3:
         raise ValueError(f"augment expects uint8 (B, H, W, 3), got {images.dtype} {tuple(images.shape)}")
-    if not cfg.enabled:
-        return images.clone()
     b = images.shape[0]
     rows = (global_rows[0], b, global_rows[1]) if global_rows is not None else (0, b, b)
     x = images.permute(0, 3, 1, 2).float() / 255.0

@@ -173,6 +173,9 @@ class RunConfig:
     bf16: bool = True               # bf16 autocast, on CUDA only
     num_workers: int = 0
     decode_cache_mb: float = 1024.0  # decoded training images kept in memory (lada.data.frames); 0 = off
+    # image features of a frozen trunk cached by `lada features`: <feature_root>/<source name> for
+    # every source (lada.data.features); null trains end to end from the frames
+    feature_root: str | None = None
     # CPU threads of torch's intra-op pool and of BLAS/OpenMP (lada.train.loop.configure_threads, set
     # when the run starts); 0 leaves the process's default (torch: one per core). On the 2-core
     # machine, under load, a fine-tune step took 1.0 s with 2 threads and 0.21 s with 1
@@ -203,6 +206,9 @@ class RunConfig:
         for name, path in dict(self.sources).items():
             if not isinstance(path, str) or not path:
                 raise ValueError(f"sources.{name} must be a directory path, got {path!r}")
+        if self.feature_root is not None and self.augment.enabled:
+            raise ValueError("feature_root: cached trunk features cannot be augmented (augment changes "
+                             "pixels); set augment.enabled false or feature_root null")
 
     def to_dict(self) -> dict[str, Any]:
         return {f.name: to_plain(getattr(self, f.name)) for f in dataclasses.fields(self)}

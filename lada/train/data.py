@@ -161,3 +161,28 @@ def check_splits(cfg: Any, train_data: Any, heldout_data: Any, kind: str) -> Non
             raise ValueError(f"{kind}: the {split} split of sources {sorted(cfg.sources)} is empty "
                              f"(heldout_fraction {cfg.heldout_fraction}: the split is by episode; "
                              f"give more episodes or change heldout_fraction)")
+
+
+def feature_cache(cfg: Any, model: Any) -> Any:
+    """The run's :class:`lada.data.features.FeatureCache` (``cfg.feature_root``/<source> for every
+    source, checked against the model's trunk), or None when the run trains from frames."""
+    if cfg.feature_root is None:
+        return None
+    from pathlib import Path
+
+    from lada.data.features import FeatureCache, model_signature
+    if "image" not in model.frozen_trunks():
+        raise ValueError(f"feature_root {cfg.feature_root}: cached features need a frozen image trunk "
+                         f"(model.freeze: towers), the model has freeze {model.cfg.freeze!r}")
+    dirs = {name: Path(cfg.feature_root) / name for name in cfg.sources}
+    return FeatureCache(dirs, expect=model_signature(model))
+
+
+def _with_features(cfg: Any) -> dict[str, str]:
+    """The run's data folders for its inputs fingerprint: its sources and, when it reads cached
+    features, their cache folders (a rebuilt cache restarts a resumable run)."""
+    out = dict(cfg.sources)
+    if cfg.feature_root is not None:
+        from pathlib import Path
+        out.update({f"features/{n}": str(Path(cfg.feature_root) / n) for n in cfg.sources})
+    return out

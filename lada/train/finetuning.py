@@ -4,7 +4,10 @@ from a pretraining checkpoint or from scratch, or the CLIP-RT* objective for the
 Targets are normalised by :class:`lada.train.normalize.ActionNormalizer` (method and statistics go
 into the checkpoint). Held-out metrics: ``l1`` (mean absolute error of the normalised chunk over
 valid steps) against ``l1_mean_action`` (predicting the normalised training mean action for every
-step). CLIP-RT* predicts one action per query: its L1 is over the chunk's first action only.
+step). CLIP-RT* predicts one action per query: its L1 is over the chunk's first action only, and
+its ``motion_groups`` metrics (per-group accuracy, the gripper command without the previous state, the
+recall of closed/open frames and of the frames where it closes or opens:
+:class:`lada.train.clip_rt_vocab.GroupTally`) count the frames it trains on (no OFT no-ops).
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from lada.train import checkpoint as C
 from lada.train import distributed as D
 from lada.train.augment import augment, center_crop
 from lada.train.config import FinetuneConfig, diff_keys
-from lada.train.data import BatchStream, check_splits, collate, eval_batches, is_map_style
+from lada.train.data import BatchStream, _with_features, check_splits, collate, eval_batches, feature_cache, is_map_style
 from lada.train.loop import Job, LogFn, run, seed_everything
 from lada.train.normalize import ActionNormalizer, compute_stats, merge_stats, read_stats
 from lada.train.objectives import FinetuneObjective, motion_class_targets
@@ -37,13 +40,15 @@ _FINETUNE_MODEL_KEYS = ("chunk", "freeze", "pretrained")
 _HEAD_KEYS = ("action_head.", "action_norm.")
 
 
-def _collate(items: list[dict[str, Any]], norm: ActionNormalizer, motion: bool) -> dict[str, Any]:
+def _collate(items: list[dict[str, Any]], norm: ActionNormalizer, motion: Any = None) -> dict[str, Any]:
+    """``motion``: CLIP-RT*'s vocabulary (its phrase ids and no-op flags are added), or None."""
     batch = collate(items)
     batch["target"] = norm.normalize(batch["actions"].float())                  # (n, K, 7)
-    if motion:
+    if motion is not None:
         if "prev_gripper" not in batch:
             raise KeyError("CLIP-RT* fine-tuning needs 'prev_gripper' in the fine-tuning items")
-        batch["motion_class"] = motion_class_targets(batch["actions"][:, 0].numpy(), batch["prev_gripper"].numpy())
+        batch["motion_class"], batch["motion_keep"] = motion_class_targets(
+            motion, batch["actions"][:, 0].numpy(), batch["prev_gripper"].numpy())
     return batch
 
 
@@ -82,7 +87,7 @@ def _instructions(sources: Mapping[str, str]) -> list[str]:
     return sorted(found)
 
 
-def build_datasets(cfg: FinetuneConfig, image_size: int, info: D.DistInfo) -> tuple[Any, Any]:
+def build_datasets(cfg: FinetuneConfig, image_size: int, info: D.DistInfo, features: Any = None) -> tuple[Any, Any]:
     if not cfg.sources:
         raise ValueError("fine-tuning needs data: give cfg.sources (name -> frames dir) or train_data")
     from lada.data.frames import FinetuneDataset
@@ -90,7 +95,7 @@ def build_datasets(cfg: FinetuneConfig, image_size: int, info: D.DistInfo) -> tu
         None if cfg.task_ratio == 1 else {i: float(cfg.task_ratio) for i in _instructions(cfg.sources)})
     common = dict(sources=dict(cfg.sources), image_size=image_size, chunk=cfg.model.chunk, seed=cfg.seed,
                   heldout_fraction=cfg.heldout_fraction, task_ratio=ratio, rank=info.rank, world_size=info.world_size,
-                  instructions=list(cfg.instructions) if cfg.instructions else None)
+                  instructions=list(cfg.instructions) if cfg.instructions else None, features=features)
     return FinetuneDataset(split="train", decode_cache_mb=cfg.decode_cache_mb, **common), FinetuneDataset(split="heldout", **common)
 
 
@@ -101,20 +106,25 @@ def evaluate(objective: FinetuneObjective, data: Any, cfg: FinetuneConfig, norm:
     objective.eval()
     dev = next(objective.parameters()).device
     fam = objective.family
-    coll = functools.partial(_collate, norm=norm, motion="motion_class" in fam.batch_extras)
+    vocab = getattr(objective, "vocabulary", None)
+    coll = functools.partial(_collate, norm=norm, motion=vocab)
     mean_norm = torch.as_tensor(norm.normalize(np.asarray(norm.stats["mean"], dtype=np.float32)))   # (7,)
     sums = torch.zeros(4, dtype=torch.float64)      # |err| model, |err| mean action, entries, gripper hits
     dims = torch.zeros(2, 7, dtype=torch.float64)   # the same two error sums per action dimension
     crop = cfg.augment.crop_scale if cfg.augment.enabled else 1.0
     class_text = objective.model.encode_descriptions(objective.phrases, trim=True) if fam.motion_classes else None
+    if fam.motion_classes:
+        from lada.train.clip_rt_vocab import GroupTally
+        tally = GroupTally(vocab)
     for batch in eval_batches(data, batch_size, cfg.eval_batches, coll):
         A = at_least_fp32(objective.embed(center_crop(batch["image"], crop).to(dev), batch["instruction"]))
         target, mask = batch["target"], batch["mask"]
         if fam.motion_classes:
-            from lada.baselines.clip_rt import decode
-            cls = objective.clip_rt.predict(A, class_text).cpu().numpy()
-            pred = torch.as_tensor(norm.normalize(decode(cls, batch["prev_gripper"].numpy())))[:, None]
+            cls = objective.clip_rt.predict(A, class_text, vocab)                  # (n, 7) phrase ids
+            pred = torch.as_tensor(norm.normalize(vocab.decode(cls)))[:, None]    # absolute gripper: no state fed in
             target, mask = target[:, :1], mask[:, :1]
+            tally.add(cls, batch["motion_class"].numpy(), batch["prev_gripper"].numpy(),
+                      (batch["motion_keep"] & mask[:, 0]).numpy())
         else:
             pred = objective.model.predict_actions(A).float().cpu()
         m = mask[..., None].expand_as(target).double()
@@ -124,6 +134,7 @@ def evaluate(objective: FinetuneObjective, data: Any, cfg: FinetuneConfig, norm:
         sums[2] += m.sum()
         sums[3] += (((pred[..., 6] > 0) == (target[..., 6] > 0)).double() * mask).sum()
     sums, dims = D.sum_over_ranks(sums), D.sum_over_ranks(dims)
+    groups = tally.summary(D.sum_over_ranks(tally.counts)) if fam.motion_classes else None
     if sums[2] == 0:
         raise ValueError("held-out fine-tuning dataset is empty: no evaluation possible")
     objective.train(was_training)
@@ -131,10 +142,13 @@ def evaluate(objective: FinetuneObjective, data: Any, cfg: FinetuneConfig, norm:
     # gripper's mean-action error, ~1 of a normalised 2, weighs most in it)
     per_dim = {name: {"l1": float(d[0] * 7 / sums[2]), "l1_mean_action": float(d[1] * 7 / sums[2]),
                       "l1_ratio": float(d[0] / d[1].clamp_min(1e-12))} for name, d in zip(ACTION_DIMS, dims.T)}
-    return {"l1": float(sums[0] / sums[2]), "l1_mean_action": float(sums[1] / sums[2]),
-            "l1_ratio": float(sums[0] / sums[1].clamp_min(1e-12)), "per_dim": per_dim,
-            "gripper_accuracy": float(sums[3] * 7 / sums[2]), "entries": int(sums[2]),
-            "chunk_positions": 1 if fam.motion_classes else cfg.model.chunk}
+    out = {"l1": float(sums[0] / sums[2]), "l1_mean_action": float(sums[1] / sums[2]),
+           "l1_ratio": float(sums[0] / sums[1].clamp_min(1e-12)), "per_dim": per_dim,
+           "gripper_accuracy": float(sums[3] * 7 / sums[2]), "entries": int(sums[2]),
+           "chunk_positions": 1 if fam.motion_classes else cfg.model.chunk}
+    if groups is not None:
+        out["motion_groups"] = groups
+    return out
 
 
 def finetune(cfg: FinetuneConfig, out_dir: str | Path, log_fn: LogFn | None = None, resume: bool | str = False,
@@ -153,7 +167,10 @@ def finetune(cfg: FinetuneConfig, out_dir: str | Path, log_fn: LogFn | None = No
     if cfg.pretrained:
         spec, pre = load_pretrained(cfg, cfg.pretrained)
     # weights come from the checkpoint, so OpenCLIP's own pretrained weights are not loaded twice
-    model = LadaModel(dataclasses.replace(cfg.model, pretrained=None) if pre else cfg.model, spec,
+    # ("wheels" is kept: it names the towers' start weights, which the feature cache is checked
+    # against; weights_follow stops them being loaded twice)
+    model = LadaModel(dataclasses.replace(cfg.model, pretrained=None) if pre and cfg.model.pretrained != "wheels"
+                      else cfg.model, spec,
                       weights_follow=pre is not None)
     if pre is not None:
         own = {k: v for k, v in pre["model"].items() if not k.startswith(_HEAD_KEYS)}
@@ -167,15 +184,21 @@ def finetune(cfg: FinetuneConfig, out_dir: str | Path, log_fn: LogFn | None = No
         objective.clip_rt.load_state_dict({k[len("clip_rt."):]: v for k, v in pre["objective"].items()
                                            if k.startswith("clip_rt.")})
     if train_data is None:
-        train_data, heldout_data = build_datasets(cfg, model.image_size, info)
+        train_data, heldout_data = build_datasets(cfg, model.image_size, info, feature_cache(cfg, model))
         check_splits(cfg, train_data, heldout_data, "finetune")
     if heldout_data is None:
         raise ValueError("finetune: heldout_data is required when train_data is given")
+    vocab = None
+    if objective.family.motion_classes:      # CLIP-RT*: its own vocabulary, fitted to this run's training split
+        from lada.train.clip_rt_vocab import fit_training_vocabulary
+        from lada.train.objectives import set_vocabulary
+        vocab = fit_training_vocabulary(train_data, cfg.sources, cfg.heldout_fraction)
+        set_vocabulary(objective, vocab)
     if action_stats is None:
         action_stats = (merge_stats(read_stats(p) for p in cfg.sources.values()) if cfg.sources
                         else _stats_from_data(train_data))
     norm = ActionNormalizer(action_stats, cfg.normalization)
-    coll = functools.partial(_collate, norm=norm, motion="motion_class" in objective.family.batch_extras)
+    coll = functools.partial(_collate, norm=norm, motion=vocab)
     stream = BatchStream(train_data, cfg.batch_size, info.rank, info.world_size, cfg.seed, cfg.num_workers, coll)
     term = objective.family.finetune_term
 
@@ -187,11 +210,12 @@ def finetune(cfg: FinetuneConfig, out_dir: str | Path, log_fn: LogFn | None = No
 
     local = cfg.batch_size // info.world_size
     payload = {"primitive_spec": spec.to_dict(), "action_stats": norm.stats, "normalization": norm.method,
-               "objective_name": cfg.objective,
+               "objective_name": cfg.objective, "towers": model.tower_info(),
+               "clip_rt_vocabulary": vocab.to_dict() if vocab is not None else None,
                "pretrained_from": {"path": str(cfg.pretrained), "step": int(pre["step"]),
                                    "variant": pre.get("variant")} if pre is not None else None}
     job = Job(kind="finetune", cfg=cfg, module=objective, stream=stream, forward=forward, weigh=weigh,
               evaluate=lambda m: evaluate(m, heldout_data, cfg, norm, local), payload=payload,
               augment=lambda x, g, rows: augment(x, cfg.augment, g, rows),
-              inputs=dict(inputs) if inputs is not None else C.inputs_fingerprint(cfg.sources, cfg.pretrained))
+              inputs=dict(inputs) if inputs is not None else C.inputs_fingerprint(_with_features(cfg), cfg.pretrained))
     return run(job, out_dir, info, log_fn, resume)

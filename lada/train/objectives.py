@@ -5,7 +5,8 @@ Pretraining variants (``PretrainConfig.variant``):
 * ``lada``    L_total = w_CL·(L_a + λ·L_m) + w_IL·L_IL, soft targets S, adaptive MA weights
 * ``no_scl``  the same with hard targets (1 only where all three primitives match)
 * ``no_aw``   soft targets, fixed weights ``fixed_weights`` (0.5 / 0.5)
-* ``clip_rt`` the CLIP-RT* objective (sigmoid BCE of the context against the 50 motion phrases)
+* ``clip_rt`` the CLIP-RT* objective (multi-positive sigmoid BCE of the context against the
+  vocabulary's motion phrases, one positive per group; no-op frames weigh nothing)
 
 ``forward`` returns the unweighted terms (and ``H_S``, the mean entropy of the row-normalised
 targets: the floor of L_a and L_m, detached, logged beside them); the weights depend on moving averages over the global
@@ -50,9 +51,9 @@ class PretrainObjective(nn.Module):
         self.temperature, self.lam = float(cfg.temperature), float(cfg.lam)
         self.soft_weights = tuple(float(w) for w in cfg.soft_weights)
         if self.family.motion_classes:
-            from lada.baselines.clip_rt import PHRASES, ClipRtObjective
+            from lada.baselines.clip_rt import ClipRtObjective
             self.clip_rt = ClipRtObjective()
-            self.phrases = list(PHRASES)
+            self.vocabulary, self.phrases = None, []    # fitted to the training data: set_vocabulary
         _freeze(model, self.family.pretrain_frozen)
 
     def targets(self, t: torch.Tensor, r: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
@@ -68,8 +69,7 @@ class PretrainObjective(nn.Module):
         dev = images.device
         A = self.embed(images, batch["instruction"])
         if self.family.motion_classes:
-            class_text = self.model.encode_descriptions(self.phrases, trim=True)           # (50, E)
-            return {"L_CL": self.clip_rt(A, class_text, batch["motion_class"].to(dev))}
+            return {"L_CL": _clip_rt_term(self, A, batch, dev)}
         ids = {n: batch[n].to(dev).long() for n in PRIMITIVES}
         g_ids = [D.gather_nograd(ids[n]) for n in PRIMITIVES]                   # (N,) each
         S = self.targets(*g_ids)                                                # (N, N)
@@ -114,9 +114,9 @@ class FinetuneObjective(nn.Module):
         self.model, self.objective = model, objective
         self.family = get_family(objective)
         if self.family.motion_classes:
-            from lada.baselines.clip_rt import PHRASES, ClipRtObjective
+            from lada.baselines.clip_rt import ClipRtObjective
             self.clip_rt = ClipRtObjective()
-            self.phrases = list(PHRASES)
+            self.vocabulary, self.phrases = None, []    # fitted to the training data: set_vocabulary
         _freeze(model, self.family.finetune_frozen)
 
     def embed(self, images: torch.Tensor, instructions: list[str]) -> torch.Tensor:
@@ -126,8 +126,7 @@ class FinetuneObjective(nn.Module):
         dev = images.device
         A = self.embed(images, batch["instruction"])
         if self.family.motion_classes:
-            class_text = self.model.encode_descriptions(self.phrases, trim=True)
-            return {"L_CL": self.clip_rt(A, class_text, batch["motion_class"].to(dev))}
+            return {"L_CL": _clip_rt_term(self, A, batch, dev)}
         pred = at_least_fp32(self.model.predict_actions(A))                     # (n, K, 7)
         target = batch["target"].to(dev)                                       # (n, K, 7)
         mask = batch["mask"].to(dev).to(pred.dtype)[..., None].expand_as(pred)  # (n, K, 7)
@@ -141,7 +140,24 @@ def _world() -> int:
     return dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
 
 
-def motion_class_targets(actions: np.ndarray, prev_gripper: np.ndarray) -> torch.Tensor:
-    """(n, 7) canonical actions, (n,) previous gripper -> (n,) CLIP-RT* class ids."""
-    from lada.baselines.clip_rt import motion_classes
-    return torch.from_numpy(motion_classes(actions, prev_gripper))
+def set_vocabulary(objective: nn.Module, vocabulary: Any) -> None:
+    """Give a CLIP-RT* objective its vocabulary (``lada.baselines.clip_rt.Vocabulary``), fitted to
+    the run's training data (``lada.train.clip_rt_vocab``) before its first step."""
+    objective.vocabulary, objective.phrases = vocabulary, list(vocabulary.phrases)
+
+
+def _clip_rt_term(objective: nn.Module, A: torch.Tensor, batch: dict[str, Any], dev: Any) -> torch.Tensor:
+    """CLIP-RT*'s L_CL: the contexts (n, E) against the (P, E) phrase features, the batch's
+    ``motion_class`` (n, 7) positives, no-op rows (``motion_keep`` False) left out."""
+    if objective.vocabulary is None:
+        raise RuntimeError("CLIP-RT* objective has no vocabulary: call set_vocabulary before training")
+    class_text = objective.model.encode_descriptions(objective.phrases, trim=True)    # (P, E)
+    return objective.clip_rt(A, class_text, batch["motion_class"].to(dev), batch["motion_keep"].to(dev))
+
+
+def motion_class_targets(vocabulary: Any, actions: np.ndarray, prev_gripper: np.ndarray
+                         ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(n, 7) canonical actions, (n,) previous gripper -> CLIP-RT*'s (n, 7) phrase ids (one per
+    group) and (n,) bool rows it trains on (not OFT no-ops)."""
+    from lada.train.clip_rt_vocab import motion_labels
+    return motion_labels(vocabulary, actions, prev_gripper)

@@ -7,15 +7,19 @@ predictor scores -- the measure that still says something where one class holds 
 (the rotation head's "no rotation", ~75% of the default data, so 2x majority would exceed 1); and
 action–primitive retrieval (top-1 of the sample's own description among the batch's distinct
 descriptions) against always guessing the batch's most frequent description. CLIP-RT* has no
-primitive heads: its primitive accuracy is that of the primitives of its decoded class action (and
-its class accuracy is reported too).
+primitive heads: its primitive accuracy is that of the primitives of its decoded action, and its
+per-group metrics (``motion_groups``: accuracy per group against the group's majority phrase, the
+gripper command without the previous state, the recall of closed/open frames and of the frames
+where the gripper closes or opens; :class:`lada.train.clip_rt_vocab.GroupTally`) are reported over
+the frames it trains on (no OFT no-ops).
 
 The learnable part of each contrastive loss (``contrastive.<loss>``, see
 :func:`lada.losses.excess_summary`): on held-out batches of the training batch size, the loss,
 its targets' entropy H (the floor), ``excess = L − H`` and the uniform prediction's excess
 ``ln N − H``. For L_a and L_m the targets are the variant's own (soft S, or hard for no_scl);
 for CLIP-RT*'s sigmoid BCE (L_CL) H = 0 and the reference is the constant prediction at the
-base rate 1/50 (a binary entropy), the best that knows nothing of the frame.
+base rate 7/P (seven positives, one per group, of the vocabulary's P phrases; a binary entropy),
+the best that knows nothing of the frame.
 """
 
 from __future__ import annotations
@@ -33,27 +37,29 @@ from lada.train import checkpoint as C
 from lada.train import distributed as D
 from lada.train.augment import augment, center_crop
 from lada.train.config import PretrainConfig
-from lada.train.data import BatchStream, check_splits, collate, eval_batches
+from lada.train.data import BatchStream, _with_features, check_splits, collate, eval_batches, feature_cache
 from lada.train.loop import Job, LogFn, run, seed_everything
 from lada.train.objectives import PRIMITIVES, LossWeighting, PretrainObjective, motion_class_targets
 from lada.variants import get_variant
 
 
-def _collate(items: list[dict[str, Any]], motion: bool) -> dict[str, Any]:
+def _collate(items: list[dict[str, Any]], motion: Any = None) -> dict[str, Any]:
+    """``motion``: CLIP-RT*'s vocabulary (its phrase ids and no-op flags are added), or None."""
     batch = collate(items)
-    if motion:   # CLIP-RT* class of each sample (needs the previous gripper state)
-        batch["motion_class"] = motion_class_targets(batch["action"].numpy(), batch["prev_gripper"].numpy())
+    if motion is not None:   # CLIP-RT* labels of each sample (no-op test needs the previous gripper)
+        batch["motion_class"], batch["motion_keep"] = motion_class_targets(
+            motion, batch["action"].numpy(), batch["prev_gripper"].numpy())
     return batch
 
 
-def build_datasets(cfg: PretrainConfig, image_size: int, info: D.DistInfo) -> tuple[Any, Any]:
+def build_datasets(cfg: PretrainConfig, image_size: int, info: D.DistInfo, features: Any = None) -> tuple[Any, Any]:
     """Train / held-out PretrainDatasets over ``cfg.sources`` (labelled frames directories)."""
     if not cfg.sources:
         raise ValueError("pretraining needs data: give cfg.sources (name -> labelled frames dir) or train_data")
     from lada.data.frames import PretrainDataset
     common = dict(sources=dict(cfg.sources), weights=dict(cfg.source_weights) or None, image_size=image_size,
                   seed=cfg.seed, shuffle_buffer=cfg.shuffle_buffer, heldout_fraction=cfg.heldout_fraction,
-                  rank=info.rank, world_size=info.world_size)
+                  rank=info.rank, world_size=info.world_size, features=features)
     return PretrainDataset(split="train", decode_cache_mb=cfg.decode_cache_mb, **common), PretrainDataset(split="heldout", **common)
 
 
@@ -67,15 +73,17 @@ def evaluate(objective: PretrainObjective, data: Any, cfg: PretrainConfig, batch
     sizes = spec.sizes()
     hist = {n: torch.zeros(sizes[n], dtype=torch.float64) for n in PRIMITIVES}
     hits = {n: torch.zeros(sizes[n], dtype=torch.float64) for n in PRIMITIVES}     # per-class correct
-    counts = torch.zeros(5, dtype=torch.float64)       # samples, retrieval hits, majority, class hits, heads' hits
-    class_hist = torch.zeros(50, dtype=torch.float64)
+    counts = torch.zeros(5, dtype=torch.float64)       # samples, retrieval hits, majority, (unused), heads' hits
     contrastive = torch.zeros(6, dtype=torch.float64)  # per-row sums (loss, entropy, ln N) of L_a, L_m
     reference = torch.zeros(1, dtype=torch.float64)    # per-row sum of the heads' reference loss
     crop = cfg.augment.crop_scale if cfg.augment.enabled else 1.0
-    class_text = None
+    class_text, tally = None, None
+    vocab = getattr(objective, "vocabulary", None)
     if objective.family.motion_classes:
-        class_text = model.encode_descriptions(objective.phrases, trim=True)
-    coll = functools.partial(_collate, motion="motion_class" in objective.family.batch_extras)
+        from lada.train.clip_rt_vocab import GroupTally
+        class_text, tally = model.encode_descriptions(objective.phrases, trim=True), GroupTally(vocab)
+    extra = tally.counts if tally is not None else torch.zeros(0, dtype=torch.float64)
+    coll = functools.partial(_collate, motion=vocab)
     for batch in eval_batches(data, batch_size, cfg.eval_batches, coll):
         A = at_least_fp32(objective.embed(center_crop(batch["image"], crop).to(dev), batch["instruction"]))
         y = {n: batch[n].long() for n in PRIMITIVES}
@@ -86,14 +94,14 @@ def evaluate(objective: PretrainObjective, data: Any, cfg: PretrainConfig, batch
             contrastive += torch.tensor(_contrastive_sums(objective, A, batch, S))
             reference += _heads_reference_sum(objective, logits, S)
         else:
-            from lada.baselines.clip_rt import decode
             from lada.primitives import decompose
-            cls = objective.clip_rt.predict(A, class_text).cpu()
-            p = decompose(decode(cls.numpy(), batch["prev_gripper"].numpy()), spec)
+            cls = objective.clip_rt.predict(A, class_text, vocab)                  # (n, 7) phrase ids
+            p = decompose(vocab.decode(cls), spec)
             pred = {n: torch.from_numpy(np.asarray(getattr(p, n), dtype=np.int64)) for n in PRIMITIVES}
-            counts[3] += (cls == batch["motion_class"]).sum()
-            class_hist += torch.bincount(batch["motion_class"], minlength=50).double()
-            contrastive[:3] += torch.tensor(_clip_rt_sums(objective, A, class_text, batch["motion_class"].to(dev)))
+            keep = batch["motion_keep"]
+            tally.add(cls, batch["motion_class"].numpy(), batch["prev_gripper"].numpy(), keep.numpy())
+            contrastive[:3] += torch.tensor(_clip_rt_sums(objective, A, class_text, batch["motion_class"].to(dev),
+                                                          keep.to(dev)))
         for n in PRIMITIVES:
             hist[n] += torch.bincount(y[n], minlength=sizes[n]).double()
             hits[n] += torch.bincount(y[n][pred[n] == y[n]], minlength=sizes[n]).double()
@@ -106,11 +114,12 @@ def evaluate(objective: PretrainObjective, data: Any, cfg: PretrainConfig, batch
         counts[2] += torch.bincount(own).max()
         if class_text is None:
             counts[4] += (_heads_retrieval(logits, y, own) == own).sum()
-    flat = torch.cat([counts, contrastive, reference, class_hist] + [hist[n] for n in PRIMITIVES]
+    flat = torch.cat([counts, contrastive, reference, extra] + [hist[n] for n in PRIMITIVES]
                      + [hits[n] for n in PRIMITIVES])
     flat = D.sum_over_ranks(flat)
-    counts, contrastive, reference, class_hist = flat[:5], flat[5:11].tolist(), float(flat[11]), flat[12:62]
-    parts = flat[62:].split([sizes[n] for n in PRIMITIVES] * 2)
+    end = 12 + len(extra)
+    counts, contrastive, reference, extra = flat[:5], flat[5:11].tolist(), float(flat[11]), flat[12:end]
+    parts = flat[end:].split([sizes[n] for n in PRIMITIVES] * 2)
     hist, hits = dict(zip(PRIMITIVES, parts[:len(PRIMITIVES)])), dict(zip(PRIMITIVES, parts[len(PRIMITIVES):]))
     present = {n: hist[n] > 0 for n in PRIMITIVES}
     total = float(counts[0])
@@ -126,9 +135,9 @@ def evaluate(objective: PretrainObjective, data: Any, cfg: PretrainConfig, batch
         "retrieval_majority": float(counts[2]) / total,
     }
     if class_text is not None:
-        out["class_accuracy"] = float(counts[3]) / total
-        out["class_majority"] = float(class_hist.max()) / total
-        out["contrastive"] = {"L_CL": excess_summary(*contrastive[:3], int(total))}
+        out["motion_groups"] = groups = tally.summary(extra)
+        out["class_accuracy"] = groups["action_accuracy"]      # every group's phrase right
+        out["contrastive"] = {"L_CL": excess_summary(*contrastive[:3], max(groups["frames"], 1))}
     else:
         out["retrieval_heads_reference"] = float(counts[4]) / total
         out["contrastive"] = {"L_a": excess_summary(*contrastive[:3], int(total)),
@@ -180,13 +189,15 @@ def _heads_reference_sum(objective: PretrainObjective, logits: dict[str, torch.T
 
 
 def _clip_rt_sums(objective: PretrainObjective, A: torch.Tensor, class_text: torch.Tensor,
-                  labels: torch.Tensor) -> list[float]:
-    """One held-out batch of CLIP-RT* -> per-row sums (BCE, 0, base-rate BCE): its loss, the
-    entropy of its binary targets, and the loss of the constant prediction 1/C for every class."""
-    c = class_text.shape[0]
-    loss = float(objective.clip_rt(A, class_text, labels)) * len(A)             # the mean over n·C
-    base = -(np.log(1 / c) + (c - 1) * np.log(1 - 1 / c)) / c
-    return [loss, 0.0, base * len(A)]
+                  labels: torch.Tensor, keep: torch.Tensor) -> list[float]:
+    """One held-out batch of CLIP-RT* -> sums over its kept rows (BCE, 0, base-rate BCE): its
+    loss, the entropy of its binary targets, and the loss of the constant prediction q = G/P (the
+    share of positives: one of each row's G groups) for every phrase."""
+    c, g, m = class_text.shape[0], labels.shape[1], int(keep.sum())
+    loss = float(objective.clip_rt(A, class_text, labels, keep)) * m            # the mean over m·P
+    q = g / c
+    base = -(q * np.log(q) + (1 - q) * np.log(1 - q))
+    return [loss, 0.0, base * m]
 
 
 def pretrain(cfg: PretrainConfig, out_dir: str | Path, log_fn: LogFn | None = None, resume: bool | str = False,
@@ -204,13 +215,19 @@ def pretrain(cfg: PretrainConfig, out_dir: str | Path, log_fn: LogFn | None = No
     model = LadaModel(cfg.model, spec, weights_follow=bool(resume) and C.last_path(out_dir).is_file())
     objective = get_variant(cfg.variant).objective(model, cfg).to(info.device)
     if train_data is None:
-        train_data, heldout_data = build_datasets(cfg, model.image_size, info)
+        train_data, heldout_data = build_datasets(cfg, model.image_size, info, feature_cache(cfg, model))
         check_splits(cfg, train_data, heldout_data, "pretrain")
     if heldout_data is None:
         raise ValueError("pretrain: heldout_data is required when train_data is given")
     family = objective.family
+    vocab = None
+    if family.motion_classes:        # CLIP-RT*: its vocabulary, fitted to the training split's actions
+        from lada.train.clip_rt_vocab import fit_training_vocabulary
+        from lada.train.objectives import set_vocabulary
+        vocab = fit_training_vocabulary(train_data, cfg.sources, cfg.heldout_fraction)
+        set_vocabulary(objective, vocab)
     stream = BatchStream(train_data, cfg.batch_size, info.rank, info.world_size, cfg.seed, cfg.num_workers,
-                         functools.partial(_collate, motion="motion_class" in family.batch_extras))
+                         functools.partial(_collate, motion=vocab))
     weighting = LossWeighting(cfg)
 
     def forward(m: nn.Module, batch: dict, images: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -228,7 +245,9 @@ def pretrain(cfg: PretrainConfig, out_dir: str | Path, log_fn: LogFn | None = No
     local = cfg.batch_size // info.world_size
     job = Job(kind="pretrain", cfg=cfg, module=objective, stream=stream, forward=forward, weigh=weigh,
               evaluate=lambda m: evaluate(m, heldout_data, cfg, local),
-              payload={"primitive_spec": spec.to_dict(), "action_stats": None, "variant": cfg.variant},
+              payload={"primitive_spec": spec.to_dict(), "action_stats": None, "variant": cfg.variant,
+                       "towers": model.tower_info(),
+                       "clip_rt_vocabulary": vocab.to_dict() if vocab is not None else None},
               augment=lambda x, g, rows: augment(x, cfg.augment, g, rows), extra=weighting,
-              inputs=dict(inputs) if inputs is not None else C.inputs_fingerprint(cfg.sources))
+              inputs=dict(inputs) if inputs is not None else C.inputs_fingerprint(_with_features(cfg)))
     return run(job, out_dir, info, log_fn, resume)
