@@ -103,19 +103,18 @@ pretrain:                        # lada.train.PretrainConfig; corpus = libero_90
   heldout_fraction: 0.15
   threads: 1                     # as finetune.threads
   batch_size: 32
-  steps: 600                     # held-out rotation balanced accuracy over seeds 0-3: 2.21-3.01x chance
-                                 # at 600 steps, 1.94-2.22x at 300, 1.99-2.24x at 400; translation 2.91-4.31x
-                                 # (1.92-3.21x at 300). Table 1 then needs the longer fine-tune below
-                                 # (docs/measurements.md, 2026-12-21)
+  steps: 2000                    # on cached features a step is ~20 ms (benchmarks/train.py --cache); the
+                                 # random-init tiny towers' 600 steps (rotation 2.21-3.01x chance over seeds
+                                 # 0-3, docs/measurements.md) were bound by the image tower's cost
   temperature: 0.07
   lam: 1.0
   soft_weights: [4.0, 2.0, 1.0]   # (w_t, w_r, w_g) of S: a shared primitive counts by its information -ln P(match), ~4:2:1 here (docs/contrastive.md)
   feature_root: data/features    # the image trunk's cached features (dvc stage features@<dataset>)
   augment: {enabled: false}      # cached features are of the unaugmented frames (lada.data.features)
-  eval_every: 100
+  eval_every: 500
   eval_batches: 40               # 1280 frames: the whole held-out split (1259 frames of the default
                                  # data; 32 batches read 1024 of them)
-  checkpoint_every: 100
+  checkpoint_every: 500
   optim: {lr: 0.001, warmup_steps: 20}
 
 finetune:                        # lada.train.FinetuneConfig, one entry per fine-tuning benchmark
@@ -138,9 +137,9 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
   benchmarks:
     libero:                      # multi-task over Table 1's twelve LIBERO tasks (three a suite)
       chunk: 8
-      steps: 5000                # LaDA on these 4 tasks, from 600 pretraining steps: 58/80 and 55/80 (seeds
-      sources:                   # 0, 1; every suite >= 10 of 20). 3000 steps gave 42/80 from 300 pretraining
-                                 # steps (49 at 5000) and 25/80 from 400 (45 at 5000): docs/measurements.md
+      steps: 8000                # twelve tasks in one model, on cached features (~20 ms a step). The tiny
+      sources:                   # towers' four-task model took 5000 steps end to end (58/80 and 55/80 over
+                                 # seeds 0 and 1; docs/measurements.md)
         libero_spatial: data/labelled/libero_spatial
         libero_object: data/labelled/libero_object
         libero_goal: data/labelled/libero_goal

@@ -24,7 +24,7 @@ def collect(model: LadaModel, batches: Iterable[Mapping[str, object]], limit: in
     out: dict[str, list[np.ndarray]] = {k: [] for k in ("A", "translation", "rotation", "gripper", "task")}
     n = 0
     for b in batches:
-        A = model.action_embedding(model.preprocess(b["image"]), model.tokenize(b["instruction"]))
+        A = model.embed(b["image"], list(b["instruction"]))
         out["A"].append(torch.nn.functional.normalize(A, dim=-1).cpu().numpy())
         for k in ("translation", "rotation", "gripper"):
             out[k].append(np.asarray(b[k]))

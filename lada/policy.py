@@ -38,7 +38,10 @@ def build_model(path: str | Path, device: str) -> tuple[Any, dict[str, Any], flo
     from lada.train import checkpoint as C
     ck = C.load(path, map_location=device)
     cfg = ck["config"]
-    mcfg = dataclasses.replace(ModelConfig.from_params(dict(cfg["model"], pretrained=None)), freeze="none")
+    # nothing trains at inference: freeze only matters where it keeps pretrained trunks frozen, which
+    # keeps them in eval mode and lets the text tower compute each instruction once (LadaModel.embed_texts)
+    base = ModelConfig.from_params(dict(cfg["model"], pretrained=None))
+    mcfg = dataclasses.replace(base, freeze="towers" if base.freeze == "towers" else "none")
     model = LadaModel(mcfg, PrimitiveSpec.from_params(ck["primitive_spec"]), weights_follow=True)
     model.load_state_dict(ck["model"])
     model.to(device).eval()
@@ -96,7 +99,7 @@ class LadaPolicy:
         from lada.train.augment import center_crop
         x = center_crop(_image_batch(image, self.device), self.crop_scale)
         m = self.model
-        A = m.action_embedding(m.preprocess(x), m.tokenize([instruction]))
+        A = m.embed(x, [instruction])
         y = m.predict_actions(A)[0].float().cpu().numpy()                  # (K, 7) normalised
         return _to_space(self.normalizer.unnormalize(y), self.action_space)
 
@@ -108,7 +111,7 @@ class LadaPolicy:
         instructions = list(instructions)
         x = center_crop(_image_stack(images, len(instructions), self.device), self.crop_scale)
         m = self.model
-        A = m.action_embedding(m.preprocess(x), m.tokenize(instructions))
+        A = m.embed(x, list(instructions))
         y = m.predict_actions(A).float().cpu().numpy()                     # (B, K, 7) normalised
         return _to_space(self.normalizer.unnormalize(y), self.action_space)
 
@@ -182,7 +185,7 @@ class ClipRtPolicy:
             if len(self.text_cache) >= self.TEXT_CACHE_SIZE:
                 self.text_cache.clear()
             m = self.model
-            feat = self.text_cache[instruction] = m.encode_text(m.tokenize(prompted([instruction])), trim=True)
+            feat = self.text_cache[instruction] = m.embed_texts(prompted([instruction]), trim=True)
         return feat
 
     def _classes(self, pixels: torch.Tensor, instructions: list[str]) -> np.ndarray:

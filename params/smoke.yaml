@@ -7,7 +7,7 @@
 profile: smoke (tiny)
 demos:
   corpora:                       # two corpora feed every stage: one LIBERO suite, one MimicGen variant
-    libero_goal: {per_task: 2}   # task 1 (Table 1's) and 2, 5 (the generalization study's instructions)
+    libero_goal: {per_task: 2}   # tasks 1, 4, 9 (Table 1's) and 2, 5 (the generalization study's instructions)
     Stack_D0: {per_task: 2}      # Table 2 and the multi-task study
     +CubeInBox: {tasks: "0", per_task: 2}   # the real-robot twin (Table R2; params/twin.yaml)
     ~libero_spatial:
@@ -52,7 +52,7 @@ finetune:
   checkpoint_every: 10
   optim: {warmup_steps: 2}
   benchmarks:
-    libero:                      # LIBERO-Goal's task 1 only (its held-out instructions at ratio 0)
+    libero:                      # LIBERO-Goal's tasks 1, 4, 9 only (its held-out instructions at ratio 0)
       steps: 20
       sources: {~libero_spatial: , ~libero_object: , ~libero_10: }
     twin: {steps: 20}
@@ -70,7 +70,7 @@ finetune:
     single_StackThree: {steps: 10, heldout_fraction: 0.3, sources: {~StackThree_D0: , +Stack_D0: data/labelled/Stack_D0}}
     single_Threading: {steps: 10, heldout_fraction: 0.3, sources: {~Threading_D0: , +Stack_D0: data/labelled/Stack_D0}}
 eval:
-  libero:                        # one episode: LIBERO-Goal's task 1 (Table 1's other columns: not measured)
+  libero:                        # one episode a task: LIBERO-Goal's 1, 4, 9 (Table 1's other columns: not measured)
     suites: [libero_goal]
     tasks: {~libero_spatial: , ~libero_object: , ~libero_10: }
     trials: 1

@@ -69,7 +69,7 @@ class ServedPolicy:
         if hasattr(p, "predict_batch"):                 # the policy's own batched path, where it has one
             return np.asarray(p.predict_batch(batch, texts), dtype=np.float32)
         m = p.model
-        y = m.predict_actions(m.action_embedding(self._pixels(batch), m.tokenize(texts))).float().cpu().numpy()
+        y = m.predict_actions(m.adapter(m.fuse(m.encode_image(self._pixels(batch)), m.embed_texts(list(texts))))).float().cpu().numpy()
         return _to_space(p.normalizer.unnormalize(y), p.action_space)
 
     def _clip_rt(self, batch: np.ndarray, texts: list[str], sessions: list[Session]) -> np.ndarray:
@@ -77,7 +77,7 @@ class ServedPolicy:
         from lada.policy import _to_space
         p = self.policy
         m = p.model
-        ctx = context(m.encode_image(self._pixels(batch)), m.encode_text(m.tokenize(prompted(texts)), trim=True)).float()
+        ctx = context(m.encode_image(self._pixels(batch)), m.embed_texts(prompted(texts), trim=True)).float()
         cls = p.vocabulary.best(torch.nn.functional.normalize(ctx, dim=-1) @ p.class_text.T)   # (B, 7) phrase ids
         a = p.vocabulary.decode(cls)                                        # (B, 7) canonical
         for s, g in zip(sessions, a[:, 6]):
