@@ -25,6 +25,7 @@ stages:
         - lada/sim/render.py
         - lada/sim/scene_env.py
         - lada/sim/substep.py
+        - lada/sim/substep_kernel.py
         - lada/data/rlds.py
         - lada/data/rlds_features.py
         - lada/data/tfrecord_io.py

@@ -18,13 +18,18 @@
     MUJOCO_GL=egl .venv/bin/python benchmarks/rollout.py --only step [--step-rounds 6] [--step-steps 60]
     MUJOCO_GL=egl .venv/bin/python benchmarks/rollout.py --only substeps [--checkpoint ...] [--batch-episodes 16]
 
-``--only substeps`` times the evaluator with and without the substep control (lada.sim.substep) on
-the same episodes, asserting the same records.
+``--only substeps`` times the evaluator with the compiled substep control (lada.sim.substep, the
+default), with its Python SubstepControl (the step before issue 42) and without either (robosuite's
+``_pre_action`` every substep) on the same episodes, asserting the same records.
+
+``--only step`` ends with ``step: ours X ms vs bare Y ms per control step (R.RRx)`` for
+libero_object (issue 42's target: <= 1.5x), after the same line for Stack_D0.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import tempfile
@@ -57,24 +62,43 @@ def bare_loop(env, task, episodes: int, max_steps: int, render_every: int) -> tu
 def step_timings(env, task, rounds: int, steps: int) -> dict[str, float]:
     """robosuite's own ``env.step``, our first control step (``_step_raw(two_phase=False)``: one
     forward fewer than robosuite's per substep), the second (``mj_step1``/``mj_step2`` around
-    robosuite's controller: ``fast_substeps=False``) and ours (the same with the later substeps'
-    control through ``lada.sim.substep``), each ``_step_raw`` followed by ``success()`` as
-    ``env.step`` has it. Each round replays one expert episode's actions from one init state under
-    all four (their order rotated round by round: this machine drifts), and asserts their states
-    and controls identical -> ms a control step of each and the ratios."""
+    robosuite's controller: ``fast_substeps=False``) and ours (the same with the substeps' control
+    compiled, ``lada.sim.substep``), each ``_step_raw`` followed by ``success()`` as ``env.step``
+    has it, and bare MuJoCo: the same substeps as ``mj_step1``/``mj_step2`` pairs with the controls
+    that ours wrote replayed into ``ctrl`` (no controller, no Python around it). Each round replays
+    one expert episode's actions from one init state under all five (their order rotated round by
+    round: this machine drifts), and asserts their states identical (controls too, but for bare,
+    which writes only the controls it replays) -> ms a control step of each and the ratios.
+
+    The bare replay simulates the very trajectory the others do. The earlier bare loop (kept as
+    ``bare_from_reset``) stepped from the init state with the controls left at the reset, so the
+    arm sagged onto other contacts than the expert's: on ``libero_object`` its substeps cost about
+    two thirds of the expert trajectory's, which made the physics look cheaper than it is."""
     import mujoco
 
     from lada.sim.base import make_expert
 
     expert = make_expert(task)
+    m, d = env.sim.model._model, env.sim.data._data
+    substeps = int(env.raw.control_timestep / env.raw.model_timestep)
+    ctrl_view = d.ctrl
+    recorded: list[np.ndarray] = []          # the round's controls, one row a substep
+
+    def bare(_a) -> None:
+        for row in next(replay):
+            mujoco.mj_step1(m, d)
+            np.copyto(ctrl_view, row)
+            mujoco.mj_step2(m, d)
+
     variants = {"robosuite": env.raw.step,
                 "previous": lambda a: (env._step_raw(a, two_phase=False), env.success()),
                 "split": lambda a: (env._step_raw(a, fast_substeps=False), env.success()),
-                "ours": lambda a: (env._step_raw(a), env.success())}
+                # the step before issue 42: lada.sim.substep's Python SubstepControl, not compiled
+                "python": lambda a: (env._step_raw(a), env.success()),
+                "ours": lambda a: (env._step_raw(a), env.success()),
+                "bare": bare}
     t = dict.fromkeys(variants, 0.0)
-    m, d = env.sim.model._model, env.sim.data._data
-    substeps = int(env.raw.control_timestep / env.raw.model_timestep)
-    bare = 0.0
+    bare_reset = 0.0
     for r in range(rounds):
         env.reset(r)
         expert.reset(env)
@@ -82,36 +106,86 @@ def step_timings(env, task, rounds: int, steps: int) -> dict[str, float]:
         for _ in range(steps):
             actions.append(np.asarray(expert.act(env), dtype=np.float64))
             env.step(actions[-1])
+        recorded = _record_substep_controls(env, r, actions, substeps)
         states = {}
         order = list(variants)[r % len(variants):] + list(variants)[:r % len(variants)]
         for which in order:
             step = variants[which]
-            env.reset(r)
-            states[which] = []
-            for a in actions:
-                t0 = time.perf_counter()
-                step(a)
-                t[which] += time.perf_counter() - t0
-                states[which].append(np.concatenate([env.get_state(), env.sim.data.ctrl]))
-        for which in ("previous", "split", "ours"):
+            with python_substeps(which == "python"):
+                env.reset(r)            # a new controller: its substep control is built now
+                replay = iter(recorded)
+                states[which] = []
+                for a in actions:
+                    t0 = time.perf_counter()
+                    step(a)
+                    t[which] += time.perf_counter() - t0
+                    states[which].append(np.concatenate([env.get_state(), env.sim.data.ctrl]))
+        for which in ("previous", "split", "python", "ours", "bare"):
             assert np.array_equal(states[which], states["robosuite"]), f"{task.suite}: {which} != robosuite"
-        # as many bare physics substeps (mj_step1 + mj_step2, no controller) from the same init
-        # state: a step's cost without Python; the rest of each variant's time is its Python
+        # the earlier bare loop: as many substeps from the same init state, controls as the reset left them
         env.reset(r)
         t0 = time.perf_counter()
         for _ in range(steps * substeps):
             mujoco.mj_step1(m, d)
             mujoco.mj_step2(m, d)
-        bare += time.perf_counter() - t0
-    res = {f"{which}_step_ms": 1e3 * v / (rounds * steps) for which, v in t.items()}
-    res["bare_physics_step_ms"] = 1e3 * bare / (rounds * steps)
+        bare_reset += time.perf_counter() - t0
+    n = rounds * steps
+    res = {f"{which}_step_ms": 1e3 * v / n for which, v in t.items() if which != "bare"}
+    res["bare_physics_step_ms"] = 1e3 * t["bare"] / n
+    res["bare_from_reset_step_ms"] = 1e3 * bare_reset / n
     for which in ("split", "ours"):       # the share of a step that is not MuJoCo's own stepping
-        res[f"{which}_python_share"] = 1.0 - bare / t[which]
+        res[f"{which}_python_share"] = 1.0 - t["bare"] / t[which]
+    res["ours_vs_bare"] = t["ours"] / t["bare"]                    # issue 42's target: <= 1.5
+    res["ours_vs_bare_from_reset"] = t["ours"] / bare_reset
     res["step_speedup"] = t["robosuite"] / t["ours"]              # our control step vs robosuite's env.step
     res["previous_step_speedup"] = t["robosuite"] / t["previous"]
     res["ours_vs_previous"] = t["previous"] / t["ours"]
     res["ours_vs_split"] = t["split"] / t["ours"]                # the substep control alone
+    res["ours_vs_python"] = t["python"] / t["ours"]              # compiled vs the step before issue 42
     return res
+
+
+@contextlib.contextmanager
+def python_substeps(on: bool = True):
+    """Inside (if ``on``), substep controls built from now on are ``lada.sim.substep``'s Python
+    ``SubstepControl``, the control step before issue 42 (each reset builds a new one)."""
+    import lada.sim.substep_kernel as kernel
+
+    if not on:
+        yield
+        return
+    saved = kernel.compiled_available
+    kernel.compiled_available = lambda: False
+    try:
+        yield
+    finally:
+        kernel.compiled_available = saved
+
+
+def _record_substep_controls(env, init: int, actions: list, substeps: int) -> list[np.ndarray]:
+    """The controls our control step writes on each physics substep of the episode from ``init``
+    under ``actions`` -> one (substeps, nu) array a control step. The substeps run one call each
+    (``substeps(a, 1)``, the same simulation as one call for all), so ``ctrl`` can be read between."""
+    import mujoco
+
+    env.reset(init)
+    raw, m, d = env.raw, env.sim.model._model, env.sim.data._data
+    out = []
+    for a in actions:
+        raw.timestep += 1
+        rows = []
+        mujoco.mj_forward(m, d)
+        control = env._substep_control()
+        control.policy_substep(a)
+        rows.append(d.ctrl.copy())
+        mujoco.mj_step(m, d)
+        for _ in range(substeps - 1):
+            control.substeps(a, 1)
+            rows.append(d.ctrl.copy())
+        raw.cur_time += raw.control_timestep
+        raw._post_action(a)
+        out.append(np.stack(rows))
+    return out
 
 
 def step_only(args) -> dict[str, float]:
@@ -273,10 +347,11 @@ def batched(args) -> dict[str, float]:
 
 
 def substeps(args) -> dict[str, float]:
-    """The evaluator with the substep control (``lada.sim.substep``, the default) vs without it
+    """The evaluator with the compiled substep control (``lada.sim.substep``, the default), with its
+    Python ``SubstepControl`` (the step before issue 42) and without either
     (``_step_raw(fast_substeps=False)``, robosuite's ``_pre_action`` on every substep), one env in
-    this process, a LaDA or CLIP-RT* policy, the same episodes in alternating rounds, envs built
-    before the timing. Asserts the same records (task, init, success, steps) both ways: the
+    this process, a LaDA or CLIP-RT* policy, the same episodes in rotating rounds, envs built
+    before the timing. Asserts the same records (task, init, success, steps) all three ways: the
     simulation is the same bit for bit, so only the time may differ."""
     from lada.sim.rollout import evaluate, read_records
     from lada.sim.scene_env import RobosuiteSceneMixin
@@ -287,28 +362,31 @@ def substeps(args) -> dict[str, float]:
     def split(self, action, two_phase=True, fast_substeps=True):
         return ours(self, action, two_phase, False)
 
-    seconds = {"ours": 0.0, "split": 0.0}
+    seconds = {"ours": 0.0, "python": 0.0, "split": 0.0}
     outcomes: dict[str, list] = {}
     try:
         with tempfile.TemporaryDirectory() as tmp:
             evaluate(factory, tasks, over, workers=0, out_parquet=Path(tmp) / "warm.parquet", inits=[0])
             for r in range(args.batch_rounds):
-                for which in (("ours", "split") if r % 2 == 0 else ("split", "ours")):
-                    RobosuiteSceneMixin._step_raw = ours if which == "ours" else split
+                names = list(seconds)
+                for which in names[r % 3:] + names[:r % 3]:
+                    RobosuiteSceneMixin._step_raw = split if which == "split" else ours
                     out = Path(tmp) / f"{which}_r{r}.parquet"
                     t0 = time.perf_counter()
-                    evaluate(factory, tasks, over, workers=0, out_parquet=out, inits=inits)
+                    with python_substeps(which == "python"):
+                        evaluate(factory, tasks, over, workers=0, out_parquet=out, inits=inits)
                     seconds[which] += time.perf_counter() - t0
                     rec = sorted((x["task_id"], x["init_index"], x["success"], x["steps"]) for x in read_records(out))
                     assert outcomes.setdefault(which, rec) == rec, f"{which}: outcomes changed between rounds"
     finally:
         RobosuiteSceneMixin._step_raw = ours
-    assert outcomes["ours"] == outcomes["split"], "the substep control changed an episode"
+    assert outcomes["ours"] == outcomes["split"] == outcomes["python"], "the substep control changed an episode"
     n = len(outcomes["ours"])
     return {"episodes": n, "steps": float(sum(o[3] for o in outcomes["ours"])),
             "successes": float(sum(o[2] for o in outcomes["ours"])),
             **{f"episodes_per_s_{k}": args.batch_rounds * n / v for k, v in seconds.items()},
-            "ours_vs_split": seconds["split"] / seconds["ours"]}
+            "ours_vs_split": seconds["split"] / seconds["ours"],
+            "ours_vs_python": seconds["python"] / seconds["ours"]}
 
 
 def main() -> None:
@@ -335,6 +413,10 @@ def main() -> None:
         res["cpu_count"] = os.cpu_count() or 0
         res["load_avg_1min"] = os.getloadavg()[0]
         print(json.dumps({k: round(v, 3) for k, v in res.items()}, indent=1))
+        # issue 42's line last, for libero_object (the scene it was set on); Stack_D0's before it
+        for suite, prefix in (("Stack_D0", "Stack_D0 step"), ("libero_object", "step")):
+            print(f"{prefix}: ours {res[f'{suite}_ours_step_ms']:.2f} ms vs bare {res[f'{suite}_bare_physics_step_ms']:.2f} ms "
+                  f"per control step ({res[f'{suite}_ours_vs_bare']:.2f}x)")
         return
     if args.only == "substeps":
         res = substeps(args)

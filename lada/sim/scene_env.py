@@ -32,6 +32,32 @@ def _controller_forward_skipped(sim):
         del sim.forward
 
 
+class _RobosuiteSubsteps:
+    """A control step with robosuite's own ``_pre_action`` on every substep (the goal set on the
+    first), where :mod:`lada.sim.substep` does not cover the env: the same interface as its
+    controls (``control_step``, ``policy_substep``, ``substeps``)."""
+
+    def __init__(self, env: Any) -> None:
+        self.env = env
+
+    def control_step(self, action: np.ndarray, substeps: int) -> None:
+        m, d = self.env.sim.model._model, self.env.sim.data._data
+        mujoco.mj_forward(m, d)
+        self.policy_substep(action)
+        mujoco.mj_step(m, d)
+        self.substeps(action, substeps - 1)
+
+    def policy_substep(self, action: np.ndarray) -> None:
+        self.env._pre_action(action, True)
+
+    def substeps(self, action: np.ndarray, n: int) -> None:
+        m, d = self.env.sim.model._model, self.env.sim.data._data
+        for _ in range(n):
+            mujoco.mj_step1(m, d)
+            self.env._pre_action(action, False)
+            mujoco.mj_step2(m, d)
+
+
 class RobosuiteSceneMixin:
     def _reset_raw(self) -> None:
         """robosuite's reset, then each gripper's command state zeroed, as a freshly built env has it.
@@ -78,10 +104,15 @@ class RobosuiteSceneMixin:
         - The observables (sampled every substep) and the observation dict: our envs run without
           camera observations and read the robot's state from ``sim`` (``robot_state``).
 
-        - robosuite's Python around the controller on those later substeps: ``fast_substeps``
-          (the default) runs them through :mod:`lada.sim.substep`, the same arithmetic on the
-          same operands (robosuite's own numba kernels), where robosuite's ``_pre_action`` spent
-          most of the step looking things up by name and taking each Jacobian twice.
+        - robosuite's Python around the controller: ``fast_substeps`` (the default) runs the
+          control step through :mod:`lada.sim.substep`, the same arithmetic on the same operands
+          (robosuite's own numba kernels), where robosuite's ``_pre_action`` spent most of the step
+          looking things up by name and taking each Jacobian twice. Its compiled form (issue 42)
+          runs the later substeps in one numba call that calls ``mj_step1``/``mj_step2`` itself,
+          and the policy step's substep as ``mj_step1``, the acceleration stage with the previous
+          controls (what robosuite's forward leaves for the robot's force-torque history), the
+          control, ``mj_step2``: the second position and velocity stage of robosuite's forward
+          and ``mj_step`` derived the same quantities from the same state, so it goes too.
 
         ``benchmarks/rollout.py --only step`` times robosuite's step, the previous loops and this one.
         Callers still get the env's ``_post_action`` bookkeeping, the only place with side effects
@@ -94,16 +125,18 @@ class RobosuiteSceneMixin:
         m, d = sim.model._model, sim.data._data
         substeps = int(env.control_timestep / env.model_timestep)
         if two_phase and m.opt.integrator != mujoco.mjtIntegrator.mjINT_RK4:
-            mujoco.mj_forward(m, d)
             with _controller_forward_skipped(sim):
                 # the controller takes a new goal on a policy step's first substep only
-                env._pre_action(action, True)
-                mujoco.mj_step(m, d)
-                control = self._substep_control() if fast_substeps else self._robosuite_substep
-                for _ in range(substeps - 1):
-                    mujoco.mj_step1(m, d)
-                    control(action)
-                    mujoco.mj_step2(m, d)
+                if fast_substeps:
+                    self._substep_control().control_step(action, substeps)
+                else:
+                    mujoco.mj_forward(m, d)
+                    env._pre_action(action, True)
+                    mujoco.mj_step(m, d)
+                    for _ in range(substeps - 1):
+                        mujoco.mj_step1(m, d)
+                        env._pre_action(action, False)
+                        mujoco.mj_step2(m, d)
         else:
             policy_step = True
             for _ in range(substeps):
@@ -115,13 +148,14 @@ class RobosuiteSceneMixin:
         env.cur_time += env.control_timestep
         env._post_action(action)
 
-    _substep: Any = None            # lada.sim.substep.SubstepControl of the current controller
+    _substep: Any = None            # (controller, data, its lada.sim.substep control)
 
     def _substep_control(self) -> Any:
-        """The control of a substep that is not a policy step: :class:`lada.sim.substep.SubstepControl`
-        (robosuite's arithmetic without its lookups by name: ``benchmarks/rollout.py --only step``)
-        where it covers the env, else robosuite's ``_pre_action``. robosuite builds a new controller
-        at every reset, so it is rebuilt then."""
+        """The control of a control step's substeps: :class:`lada.sim.substep.CompiledSubsteps`
+        (robosuite's arithmetic compiled: ``benchmarks/rollout.py --only step``), else
+        :class:`lada.sim.substep.SubstepControl` (the same in Python) where it covers the env, else
+        robosuite's ``_pre_action``. robosuite builds a new controller at every reset, so it is
+        rebuilt then."""
         env = self.raw
         controller, data = getattr(env.robots[0], "controller", None), env.sim.data
         cached = self._substep
@@ -129,12 +163,8 @@ class RobosuiteSceneMixin:
             from lada.sim.substep import substep_control
 
             fast = substep_control(env)
-            self._substep = cached = (controller, data, fast if fast is not None else self._robosuite_substep)
+            self._substep = cached = (controller, data, fast if fast is not None else _RobosuiteSubsteps(env))
         return cached[2]
-
-    def _robosuite_substep(self, action: np.ndarray) -> None:
-        """robosuite's own control of a substep that is not a policy step (no new goal)."""
-        self.raw._pre_action(action, False)
 
     _perturber: Any = None          # lada.sim.perturb.Perturber, built by set_perturbation
 

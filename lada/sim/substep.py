@@ -19,6 +19,13 @@ ranges. It leaves the controller's and the robot's attributes as robosuite's ste
 It covers the one configuration our envs build: one ``SingleArm`` with one gripper, robosuite's
 ``OSC_POSE`` controller without interpolators. :func:`substep_control` returns None for anything
 else, and the env then keeps robosuite's ``_pre_action``.
+
+:class:`CompiledSubsteps` (issue 42), what our envs run: the same arithmetic again, compiled with
+numba, and a control step's later substeps (``mj_step1``, the control, ``mj_step2``, 24 times in
+LIBERO and MimicGen) in one call, MuJoCo's C functions called from the compiled loop; the policy
+step's substep too, except the goal set, which stays robosuite's ``set_goal``. Bit for bit
+robosuite's (``tests/test_substep_compiled.py``, ``tests/test_scene_env.py``). Where numba or the
+MuJoCo library file is missing, :class:`SubstepControl` runs instead.
 """
 
 from __future__ import annotations
@@ -27,6 +34,8 @@ from typing import Any
 
 import mujoco
 import numpy as np
+
+from lada.sim import substep_kernel as _kernel
 
 
 # np.clip's ufunc, without its Python wrappers (numpy 2's np._core.umath; np.clip where that is absent)
@@ -42,7 +51,7 @@ class SubstepControl:
         self._opspace, self._orientation_error, self._nullspace = opspace_matrices, orientation_error, nullspace_torques
         robot = env.robots[0]
         c = robot.controller
-        self.robot, self.controller, self.gripper = robot, c, robot.gripper
+        self.env, self.robot, self.controller, self.gripper = env, robot, c, robot.gripper
         sim = env.sim
         self.m, self.d = sim.model._model, sim.data._data
         self.sid = sim.model.site_name2id(c.eef_name)
@@ -122,6 +131,155 @@ class SubstepControl:
         self._ctrl[self._grip] = self.grip_bias + self.grip_weight * gripper_action
         self._ctrl[self._arm] = robot.torques
 
+    def control_step(self, action: np.ndarray, substeps: int) -> None:
+        """A control step's ``substeps`` physics substeps (``RobosuiteSceneMixin._step_raw`` says
+        why this equals robosuite's): forward, the policy step's control, ``mj_step``, then the
+        later substeps."""
+        mujoco.mj_forward(self.m, self.d)
+        self.policy_substep(action)
+        mujoco.mj_step(self.m, self.d)
+        self.substeps(action, substeps - 1)
+
+    def policy_substep(self, action: np.ndarray) -> None:
+        """The control of a policy step's first substep (the goal is set), the state forwarded:
+        robosuite's own."""
+        self.env._pre_action(action, True)
+
+    def substeps(self, action: np.ndarray, n: int) -> None:
+        """``n`` physics substeps after a policy step's first: ``mj_step1``, the control, ``mj_step2``."""
+        m, d = self.m, self.d
+        for _ in range(n):
+            mujoco.mj_step1(m, d)
+            self(action)
+            mujoco.mj_step2(m, d)
+
+
+class CompiledSubsteps(SubstepControl):
+    """:class:`SubstepControl` compiled (``_compiled_substeps`` and friends, numba): the same
+    arithmetic on operands of the same layouts, so bit for bit robosuite's, without a Python call
+    per substep. Only for robosuite's ``PandaGripper`` (its command update is compiled too)."""
+
+    def __init__(self, env: Any, functions: np.ndarray) -> None:
+        super().__init__(env)
+        self._fns = functions
+        c, robot, g = self.controller, self.robot, self.gripper
+        self._uncoupling = bool(c.uncoupling)
+        # the model's address once; the data's is read at each call (d._address), and
+        # _substep_control builds a new object for a new MjData anyway
+        self._m_addr = self.m._address
+        # Robot.get_sensor_measurement's slices of sensordata, looked up by name there on every call
+        sm = env.sim.model
+        self._sensor = {}
+        for key in ("force_ee", "torque_ee"):
+            sid = sm.sensor_name2id(g.important_sensors[key])
+            start = int(np.sum(sm.sensor_dim[:sid]))
+            self._sensor[key] = slice(start, start + int(sm.sensor_dim[sid]))
+        self._sensordata = self.d.sensordata
+        self._joint_pos_index = np.asarray(robot._ref_joint_pos_indexes)
+        self._ones10 = np.ones(10) / 10.0           # SingleArm.control's moving-average kernel
+
+    def _goal(self) -> tuple:
+        c = self.controller
+        return (np.asarray(c.goal_pos, dtype=np.float64), np.asarray(c.goal_ori, dtype=np.float64),
+                np.asarray(c.kp, dtype=np.float64), np.asarray(c.kd, dtype=np.float64),
+                np.asarray(c.initial_joint, dtype=np.float64))
+
+    def _actuation(self, action: np.ndarray) -> tuple:
+        return (self.torque_low, self.torque_high, self._panda_step,
+                np.sign(np.asarray(action[self.control_dim:], dtype=np.float64)),
+                np.array(self.gripper.current_action, dtype=np.float64), self.grip_bias, self.grip_weight,
+                self._ctrl, self._arm, self._grip)
+
+    def _set_state(self, state: tuple) -> None:
+        """What robosuite's ``update`` leaves on the controller (its quantities, in its layouts)."""
+        c = self.controller
+        (c.ee_pos, c.ee_ori_mat, c.ee_pos_vel, c.ee_ori_vel, c.joint_pos, c.joint_vel,
+         c.J_pos, c.J_ori, c.J_full, c.mass_matrix) = state
+
+    def _actuated(self, torques: np.ndarray, clipped: np.ndarray, current_action: np.ndarray) -> None:
+        """What ``run_controller`` and ``SingleArm.control`` leave on the controller, robot and gripper."""
+        c = self.controller
+        c.torques = torques
+        c.new_update = True
+        self.robot.torques = clipped
+        self.gripper.current_action = current_action
+
+    def control_step(self, action: np.ndarray, substeps: int) -> None:
+        """:meth:`SubstepControl.control_step` with one forward fewer: robosuite's forward before
+        the policy step's control and ``mj_step``'s own forward after it derive the same position-
+        and velocity-stage quantities from the same state, so ``mj_step1`` computes them once and
+        only the acceleration stage runs twice, before the control (the force-torque sensors the
+        robot's history takes, with the previous controls, as robosuite's forward has them) and
+        in ``mj_step2`` (with the new controls, as ``mj_step`` has it)."""
+        if len(action) != self.action_dim:
+            raise ValueError(f"environment got invalid action dimension -- expected {self.action_dim}, got {len(action)}")
+        state = _kernel._compiled_begin(self._fns, self._m_addr, self.d._address, self.sid, self._xpos, self._xmat,
+                                self._qpos, self._qvel, self._qM, self._jacp, self._jacr, self._full_m, self._qp,
+                                self._qv, _kernel._VEL_STAGE)
+        self._policy_control(action, state)
+        if substeps > 1:
+            self._run_substeps(action, substeps - 1, True)
+        else:
+            mujoco.mj_step2(self.m, self.d)
+
+    def policy_substep(self, action: np.ndarray) -> None:
+        """``SingleArm.control(action, policy_step=True)`` on a forwarded state: ``update``
+        (compiled; skipped where robosuite skips it, ``new_update`` false), robosuite's own ``set_goal``, the control
+        (compiled) from the controller's quantities as ``run_controller`` reads them, then the
+        robot's history buffers as robosuite pushes them."""
+        if len(action) != self.action_dim:
+            raise ValueError(f"environment got invalid action dimension -- expected {self.action_dim}, got {len(action)}")
+        self._policy_control(action, _kernel._compiled_update(
+            self._fns, self._m_addr, self.d._address, self.sid, self._xpos, self._xmat, self._qpos, self._qvel,
+            self._qM, self._jacp, self._jacr, self._full_m, self._qp, self._qv))
+
+    def _policy_control(self, action: np.ndarray, state: tuple) -> None:
+        """The policy step's control given ``update``'s quantities of the current state."""
+        c = self.controller
+        if c.new_update:
+            self._set_state(state)
+            c.new_update = False
+        arm_action = action[:self.control_dim]
+        c.set_goal(arm_action)            # its update() is skipped: new_update is false now
+        torques, clipped, current_action = _kernel._compiled_control(
+            c.ee_pos, c.ee_ori_mat, c.ee_pos_vel, c.ee_ori_vel, c.joint_pos, c.joint_vel, c.J_pos, c.J_ori,
+            c.J_full, c.mass_matrix, self._bias[self._qv], *self._goal(), self._uncoupling, *self._actuation(action))
+        self._actuated(torques, clipped, current_action)
+        self._push_history(action)
+
+    def _push_history(self, action: np.ndarray) -> None:
+        """``SingleArm.control``'s pushes on a policy step, the same numpy operations (its
+        properties' lookups by name hoisted)."""
+        from robosuite.utils.transform_utils import mat2quat
+
+        robot, c, sd = self.robot, self.controller, self._sensordata
+        robot.recent_qpos.push(self._qpos[self._joint_pos_index])
+        robot.recent_actions.push(action)
+        robot.recent_torques.push(robot.torques)
+        robot.recent_ee_forcetorques.push(np.concatenate((np.array(sd[self._sensor["force_ee"]]),
+                                                          np.array(sd[self._sensor["torque_ee"]]))))
+        robot.recent_ee_pose.push(np.concatenate((c.ee_pos, mat2quat(c.ee_ori_mat))))
+        robot.recent_ee_vel.push(np.concatenate((c.ee_pos_vel, c.ee_ori_vel)))
+        robot.recent_ee_vel_buffer.push(np.concatenate((c.ee_pos_vel, c.ee_ori_vel)))
+        diffs = np.vstack([robot.recent_ee_acc.current, robot.control_freq * np.diff(robot.recent_ee_vel_buffer.buf, axis=0)])
+        ee_acc = np.array([np.convolve(col, self._ones10, mode="valid")[0] for col in diffs.transpose()])
+        robot.recent_ee_acc.push(ee_acc)
+
+    def substeps(self, action: np.ndarray, n: int) -> None:
+        if len(action) != self.action_dim:
+            raise ValueError(f"environment got invalid action dimension -- expected {self.action_dim}, got {len(action)}")
+        if n <= 0:
+            return
+        self._run_substeps(action, n, False)
+
+    def _run_substeps(self, action: np.ndarray, n: int, finish_first: bool) -> None:
+        *state, torques, clipped, current_action = _kernel._compiled_substeps(
+            n, finish_first, self._fns, self._m_addr, self.d._address, self.sid, self._xpos, self._xmat, self._qpos,
+            self._qvel, self._qM, self._bias, self._jacp, self._jacr, self._full_m, self._qp, self._qv, *self._goal(),
+            self._uncoupling, *self._actuation(action))
+        self._set_state(tuple(state))
+        self._actuated(torques, clipped, current_action)
+
 
 # robosuite env classes between ours and RobotEnv whose ``_pre_action`` is only
 # ``super()._pre_action(action, policy_step=policy_step)`` (LIBERO's BDDL base domain)
@@ -153,4 +311,8 @@ def substep_control(env: Any) -> SubstepControl | None:
             break
         if "_pre_action" in vars(cls) and (cls.__module__, cls.__qualname__) not in PASS_THROUGH_PRE_ACTION:
             return None
+    from robosuite.models.grippers.panda_gripper import PandaGripper
+
+    if _kernel.compiled_available() and type(robot.gripper) is PandaGripper and robot.gripper.dof == 1:
+        return CompiledSubsteps(env, _kernel.mujoco_functions())
     return SubstepControl(env)
