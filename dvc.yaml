@@ -29,6 +29,7 @@ stages:
         - lada/data/rlds.py
         - lada/data/rlds_features.py
         - lada/data/tfrecord_io.py
+        - lada/fileio.py
         - pipeline/stages/demos.py
       params:
         - render
@@ -51,6 +52,7 @@ stages:
         - ${item.source}
         - lada/data
         - lada/hashing.py
+        - lada/fileio.py
         - lada/actions.py
         - pipeline/stages/data.py
       params:
@@ -66,6 +68,7 @@ stages:
       - lada/primitives.py
       - lada/data
       - lada/hashing.py
+      - lada/fileio.py
       - lada/actions.py
       - pipeline/stages/data.py
     params:
@@ -85,6 +88,7 @@ stages:
         - lada/model.py
         - lada/model_configs
         - lada/towers.py
+        - lada/fileio.py
         - pipeline/stages/features.py
       params:
         - model
@@ -105,6 +109,7 @@ stages:
         - lada/variants.py
         - lada/data/features.py
         - lada/hashing.py
+        - lada/fileio.py
         - lada/model.py
         - lada/towers.py
         - lada/losses.py
@@ -142,6 +147,7 @@ stages:
         - lada/variants.py
         - lada/data/features.py
         - lada/hashing.py
+        - lada/fileio.py
         - lada/model.py
         - lada/towers.py
         - lada/losses.py
@@ -276,6 +282,7 @@ stages:
         - lada/sim
         - lada/policy.py
         - lada/hashing.py
+        - lada/fileio.py
         - lada/stats.py
         - lada/model.py
         - lada/towers.py
@@ -319,6 +326,7 @@ stages:
         - lada/sim
         - lada/policy.py
         - lada/hashing.py
+        - lada/fileio.py
         - lada/stats.py
         - pipeline/stages/studies.py
         - lada/model.py
@@ -357,6 +365,7 @@ stages:
         - lada/sim
         - lada/policy.py
         - lada/hashing.py
+        - lada/fileio.py
         - lada/stats.py
         - pipeline/stages/studies.py
         - lada/model.py
@@ -391,6 +400,7 @@ stages:
       - lada/data/rlds.py                  # lada.sim.demos.report
       - lada/data/rlds_features.py
       - lada/data/tfrecord_io.py
+      - lada/fileio.py
       - pipeline/stages/robustness.py
     params:
       - profile
@@ -413,6 +423,7 @@ stages:
         - lada/sim
         - lada/policy.py
         - lada/hashing.py
+        - lada/fileio.py
         - lada/stats.py
         - lada/model.py
         - lada/towers.py
@@ -451,6 +462,7 @@ stages:
         - lada/sim
         - lada/policy.py
         - lada/hashing.py
+        - lada/fileio.py
         - lada/stats.py
         - lada/model.py
         - lada/towers.py
@@ -491,6 +503,7 @@ stages:
       - lada/data/features.py
       - lada/policy.py
       - lada/hashing.py
+      - lada/fileio.py
       - lada/train
       - lada/variants.py
       - lada/baselines/clip_rt.py
@@ -524,6 +537,7 @@ stages:
       - lada/baselines/clip_rt.py
       - lada/stats.py
       - lada/reported.py
+      - lada/fileio.py
       - pipeline/stages/report.py
     params:
       - profile

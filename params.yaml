@@ -24,6 +24,8 @@ model:                           # lada.model.ModelConfig
   chunk: 8                       # overridden per benchmark (LIBERO 8, MimicGen 4)
   freeze: towers                 # both pretrained trunks frozen, their projections trained: training reads
                                  # the trunk's features from data/features (`lada features`)
+  image_pool: spatial            # the trunk's 4x4 map through a trainable projection (lada.model.
+                                 # SpatialProjection) instead of its global average: which bowl, where
 
 # ---- rendering: one set of options for demonstrations and evaluation (training frames = eval frames)
 render:                          # lada.sim.render.RenderConfig; paper: both true (robosuite's defaults)

@@ -39,6 +39,7 @@ from lada.primitives import PrimitiveSpec
 
 _CONFIG_DIR = Path(__file__).parent / "model_configs"
 FREEZE_CHOICES = ("none", "vision", "text", "all", "towers")
+IMAGE_POOLS = ("avg", "spatial")
 OPENAI_MEAN = (0.48145466, 0.4578275, 0.40821073)
 OPENAI_STD = (0.26862954, 0.26130258, 0.27577711)
 
@@ -60,10 +61,14 @@ class ModelConfig:
     hidden_dim: int = 512              # MLP adapter and action head width
     chunk: int = 8                     # K actions predicted per query
     freeze: str = "none"               # none | vision | text | all (both encoders) | towers (both trunks)
+    image_pool: str = "avg"            # avg: the trunk's global pool | spatial: SpatialProjection
+                                       # of its last block's map (timm towers only)
 
     def __post_init__(self) -> None:
         if self.freeze not in FREEZE_CHOICES:
             raise ValueError(f"freeze must be one of {FREEZE_CHOICES}, got {self.freeze!r}")
+        if self.image_pool not in IMAGE_POOLS:
+            raise ValueError(f"image_pool must be one of {IMAGE_POOLS}, got {self.image_pool!r}")
         if self.hidden_dim < 1 or self.chunk < 1:
             raise ValueError(f"hidden_dim and chunk must be >= 1, got {self.hidden_dim}, {self.chunk}")
         if self.pretrained and not Path(self.pretrained).exists() and "/" in self.pretrained:
@@ -74,6 +79,9 @@ class ModelConfig:
                              f"({', '.join(TOWERS)}), got clip_model {self.clip_model!r}")
         if self.freeze == "towers" and self.clip_model not in TOWERS:
             raise ValueError(f"freeze: towers needs a timm + HF tower model ({', '.join(TOWERS)}), "
+                             f"got clip_model {self.clip_model!r}")
+        if self.image_pool == "spatial" and self.clip_model not in TOWERS:
+            raise ValueError(f"image_pool: spatial needs a timm tower model ({', '.join(TOWERS)}), "
                              f"got clip_model {self.clip_model!r}")
 
     @classmethod
@@ -101,6 +109,32 @@ class FiLM(nn.Module):
     def forward(self, v: torch.Tensor, l: torch.Tensor) -> torch.Tensor:   # (B, D), (B, C) -> (B, D)
         gamma, beta = self.proj(l).chunk(2, dim=-1)
         return v * (1 + gamma) + beta
+
+
+class SpatialProjection(nn.Module):
+    """The image head of ``image_pool: spatial``: the trunk's last-block map (B, C, h, w), or its
+    flattening (B, C*h*w) as the feature cache stores it, -> (B, E).
+
+    A 1x1 convolution reduces the channels, and one Linear reads the reduced map cell by cell,
+    so the embedding keeps *where* things are. A global average pool keeps only *what*: with it
+    the frozen Lite0 trunk's policy went to a black bowl in none of 21 libero_spatial episodes
+    (whose tasks differ only in which of two identical bowls) and solved 13/21 of libero_object's
+    (different objects) (reports at 2ca64b5). robomimic's visuomotor policies keep the map for
+    the same reason (a spatial softmax over ResNet features)."""
+
+    def __init__(self, channels: int, grid: tuple[int, int], embed_dim: int, reduced: int = 64) -> None:
+        super().__init__()
+        self.channels, self.grid = channels, tuple(grid)
+        self.reduce = nn.Conv2d(channels, reduced, kernel_size=1)
+        self.proj = nn.Linear(reduced * self.grid[0] * self.grid[1], embed_dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:                # (B, C, h, w) | (B, C*h*w) -> (B, E)
+        if x.ndim == 2:
+            x = x.view(x.shape[0], self.channels, *self.grid)
+        if tuple(x.shape[1:]) != (self.channels, *self.grid):
+            raise ValueError(f"SpatialProjection expects (B, {self.channels}, {self.grid[0]}, {self.grid[1]}) "
+                             f"trunk maps, got {tuple(x.shape)}")
+        return self.proj(F.gelu(self.reduce(x)).flatten(1))
 
 
 def mlp(inp: int, hidden: int, out: int) -> nn.Sequential:
@@ -146,6 +180,8 @@ class LadaModel(nn.Module):
                 clip, _, _ = oc.create_model_and_transforms(cfg.clip_model, pretrained=cfg.pretrained)
             tokenizer = oc.get_tokenizer(cfg.clip_model)
         self.clip = clip
+        if cfg.image_pool == "spatial":
+            self._spatial_head(clip, int(oc.get_model_config(cfg.clip_model)["embed_dim"]))
         # A convolutional image tower (the default profile's ModifiedResNet) runs in NHWC: on this
         # CPU oneDNN's convolutions are faster in it (a pretraining step 1.24x, fine-tuning 1.03x at
         # one thread, benchmarks/train.py --step-options). Short runs give the NCHW numbers bit for
@@ -195,6 +231,25 @@ class LadaModel(nn.Module):
         text = over.get("text_cfg", base["text_cfg"])
         tok = HFTokenizer(text["hf_tokenizer_name"], context_length=text["context_length"])
         return clip, tok
+
+    @staticmethod
+    def _spatial_head(clip: nn.Module, embed_dim: int) -> None:
+        """Cut the timm trunk after its last block (no 1x1 head convolution, no pooling: the map
+        (B, C, h, w), C = 320 for Lite0, h = w = image_size / 32) and put a SpatialProjection in
+        place of the pooled feature's Linear. The head convolution's 1280 channels would make a
+        cached frame 4x larger (80 KB at 4x4), and the trainable 1x1 reduction takes its place."""
+        trunk = clip.visual.trunk
+        if not all(hasattr(trunk, a) for a in ("conv_head", "bn2", "blocks")):
+            raise ValueError(f"image_pool: spatial needs an EfficientNet-style timm trunk, got {type(trunk).__name__}")
+        trunk.conv_head, trunk.bn2 = nn.Identity(), nn.Identity()
+        trunk.reset_classifier(0, global_pool="")
+        size = clip.visual.image_size
+        with torch.no_grad():
+            was = trunk.training
+            trunk.eval()
+            c, h, w = trunk(torch.zeros(1, 3, *size)).shape[1:]
+            trunk.train(was)
+        clip.visual.head = SpatialProjection(int(c), (int(h), int(w)), embed_dim)
 
     def _freeze(self, what: str) -> None:
         vision = what in ("vision", "all")
@@ -262,21 +317,27 @@ class LadaModel(nn.Module):
 
     @torch.no_grad()
     def trunk_image_features(self, pixels: torch.Tensor) -> torch.Tensor:  # (B, 3, S, S) -> (B, F)
-        """The image trunk's pooled output before the projection: what the feature cache stores
-        (``lada features``). Only for a frozen trunk, whose output is a function of the frame."""
+        """The image trunk's output before the projection, flattened: what the feature cache stores
+        (``lada features``): the pooled vector, or with ``image_pool: spatial`` the (C, h, w) map
+        as C*h*w. Only for a frozen trunk, whose output is a function of the frame."""
         if "image" not in self.frozen_trunks():
             raise ValueError("trunk_image_features needs a frozen image trunk (model.freeze: towers)")
         was = self.clip.visual.trunk.training
         self.clip.visual.trunk.eval()
         try:
-            return self.clip.visual.trunk(pixels)
+            return self.clip.visual.trunk(pixels).flatten(1)
         finally:
             self.clip.visual.trunk.train(was)
 
     @property
     def trunk_feature_dim(self) -> int | None:
         """F of :meth:`trunk_image_features` (None for a model of one piece)."""
-        return int(self.clip.visual.trunk.num_features) if self.towers is not None else None
+        if self.towers is None:
+            return None
+        head = self.clip.visual.head
+        if isinstance(head, SpatialProjection):
+            return head.channels * head.grid[0] * head.grid[1]
+        return int(self.clip.visual.trunk.num_features)
 
     def image_features(self, x: torch.Tensor) -> torch.Tensor:
         """uint8 frames (B, H, W, 3) or cached trunk features float (B, F) -> (B, E).

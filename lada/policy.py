@@ -236,7 +236,11 @@ def load_policy(path: str | Path, action_space: str = "osc_pose", device: str = 
     from lada.train import checkpoint as C
     family = checkpoint_family(C.load(path))
     cls = family.policy_class() if family is not None else LadaPolicy
-    return cls.from_checkpoint(path, action_space, device=device)
+    try:
+        return cls.from_checkpoint(path, action_space, device=device)
+    except (RuntimeError, KeyError, TypeError) as e:   # e.g. a state dict of another architecture
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise C.CheckpointError(f"{path}: cannot build a {cls.__name__} from it ({first})") from e
 
 
 class PolicyFactory:

@@ -20,7 +20,6 @@ import csv
 import json
 import math
 import os
-import tempfile
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +29,7 @@ import numpy as np
 
 from lada import reported as R
 from lada import variants as V
+from lada.fileio import atomic_write
 from lada.variants import ABLATION_VARIANTS, BASELINE_VARIANT, REFERENCE_VARIANT, VARIANT_NAMES  # noqa: F401
 from lada.stats import PairedDiff, newcombe_paired_interval, paired_difference, wilson_interval  # noqa: F401
 
@@ -279,14 +279,6 @@ def render_latex(spec: TableSpec, rows: Sequence[MeasuredRow]) -> str:
     return "\n".join(out) + "\n"
 
 
-def _atomic_write(path: Path, data: str | bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "wb") as f:
-        f.write(data.encode() if isinstance(data, str) else data)
-    os.replace(tmp, path)
-
-
 def build_tables(metrics: Sequence[Mapping[str, Any]], variants: Sequence[str] = DEFAULT_VARIANTS,
                  table_variants: Mapping[str, Sequence[str]] | None = None) -> dict[str, tuple[str, str]]:
     """``{"libero"|"mimicgen"|"ablation": (markdown, latex)}``. ``table_variants``: the measured
@@ -310,7 +302,7 @@ def write_tables(metrics: Sequence[Mapping[str, Any]], out_dir: str | os.PathLik
     for name, (md, tex) in build_tables(metrics, variants, table_variants).items():
         for ext, text in (("md", md), ("tex", tex)):
             p = Path(out_dir) / "tables" / f"{name}.{ext}"
-            _atomic_write(p, text)
+            atomic_write(p, text)
             paths.append(p)
     return paths
 
@@ -323,9 +315,7 @@ def _save(fig: Any, path: str | os.PathLike[str]) -> Path:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
     plt.close(fig)
-    p = Path(path)
-    _atomic_write(p, buf.getvalue())
-    return p
+    return atomic_write(path, buf.getvalue())
 
 
 def _figure(ncols: int, width: float = 4.2, height: float = 3.4) -> tuple[Any, np.ndarray]:

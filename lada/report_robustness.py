@@ -18,7 +18,8 @@ from pathlib import Path
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence, Union
 
-from lada.report import DASH, Rate, _atomic_write, _by_variant, _md, _md_cell, _source, _tex_cell, _tex_escape, rate_from_block
+from lada.fileio import atomic_write
+from lada.report import DASH, Rate, _by_variant, _md, _md_cell, _source, _tex_cell, _tex_escape, rate_from_block
 from lada.variants import get_variant
 
 EXPERT = "Scripted expert"
@@ -163,6 +164,6 @@ def write_robustness(metrics: Sequence[Mapping[str, Any]], out_dir: str | os.Pat
     paths = []
     for ext, render in (("md", render_markdown), ("tex", render_latex)):
         p = Path(out_dir) / "tables" / f"robustness.{ext}"
-        _atomic_write(p, "\n".join(render(metrics, variants, k) for k in kinds))
+        atomic_write(p, "\n".join(render(metrics, variants, k) for k in kinds))
         paths.append(p)
     return paths

@@ -6,7 +6,7 @@
 # Overlay keys: `key: v` overrides a key of params.yaml (mappings merge key by key, anything else
 # replaces), `+key: v` adds a key params.yaml lacks, `~key:` removes one.
 profile: paper (ViT-L/14, OXE, 50 trials)
-model: {clip_model: ViT-L-14, pretrained: checkpoints/open_clip_ViT-L-14-openai.pt, freeze: none}
+model: {clip_model: ViT-L-14, pretrained: checkpoints/open_clip_ViT-L-14-openai.pt, freeze: none, image_pool: avg}
 render:                          # robosuite's defaults: reflections, multisampling, full meshes
   reflections: true
   multisample: true

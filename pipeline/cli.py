@@ -8,12 +8,26 @@ from __future__ import annotations
 
 import importlib
 import pkgutil
+import sys
 
 import typer
 
 import pipeline.stages as _stages
 
-app = typer.Typer(
+class _App(typer.Typer):
+    """The ``lada`` command: a checkpoint that does not load is one line on stderr and exit 2
+    (``lada.train.checkpoint.CheckpointError`` names the file), not a traceback."""
+
+    def __call__(self, *args, **kwargs):
+        from lada.train.checkpoint import CheckpointError
+        try:
+            return super().__call__(*args, **kwargs)
+        except CheckpointError as e:
+            print(f"lada: {e}", file=sys.stderr)
+            sys.exit(2)
+
+
+app = _App(
     name="lada",
     help="LaDA pipeline stages. Each reads params.yaml and writes the outputs declared in dvc.yaml.",
     no_args_is_help=True,

@@ -9,6 +9,7 @@ deps is, or lies inside, one of the other's outs).
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import shutil
@@ -20,6 +21,8 @@ from pathlib import Path
 from typing import Any, Iterator, Mapping
 
 import yaml
+
+from lada.fileio import atomic_write
 
 
 @dataclass(frozen=True)
@@ -212,10 +215,9 @@ def prune_lock(root: Path, names: set[str]) -> list[str]:
     if stale:
         for k in stale:
             del data["stages"][k]
-        tmp = path.with_name(f".{path.name}.tmp")
-        with open(tmp, "w") as f:
-            yaml_rt.dump(data, f)
-        os.replace(tmp, path)
+        buf = io.StringIO()
+        yaml_rt.dump(data, buf)
+        atomic_write(path, buf.getvalue())
     return stale
 
 

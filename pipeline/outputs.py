@@ -3,8 +3,9 @@ nowhere else, with no MLflow involved: :mod:`pipeline.tracking` mirrors what thi
 so a stage's outputs are the same whether a tracking store is reachable or switched off
 (``LADA_TRACKING=0``).
 
-Both are written atomically (a temporary file in the same folder, then ``os.replace``), so a
-stage killed mid-write leaves the previous file or none, never half a JSON that DVC would hash.
+Both are written atomically (:mod:`lada.fileio`: a temporary file in the same folder, then
+``os.replace``), so a stage killed mid-write leaves the previous file or none, never half a JSON
+that DVC would hash.
 """
 
 from __future__ import annotations
@@ -12,32 +13,28 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from pathlib import Path
 from typing import Any, Mapping
 
+from lada.fileio import atomic_write
 from pipeline.params import flatten
 
 _LIST_MAX = 4                    # longer numeric lists are data, not metrics
 
 
 def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return p
+    """``text`` (UTF-8) at ``path`` atomically: :func:`lada.fileio.atomic_write` under its old name."""
+    return atomic_write(path, text)
 
 
 def write_metrics(path: str | os.PathLike[str], metrics: Mapping[str, Any]) -> Path:
-    """The DVC metrics file: ``metrics`` as sorted, indented JSON (non-JSON leaves as strings)."""
-    return atomic_write_text(path, json.dumps(metrics, indent=2, sort_keys=True, default=str) + "\n")
+    """The DVC metrics file: ``metrics`` as sorted, indented JSON (non-JSON leaves as strings),
+    with ``host``: what its numbers ran on (:func:`lada.hostinfo.host_info`: CPU model and SIMD
+    flags, BLAS kernel, torch CPU capability, MuJoCo version), unless the caller gave one."""
+    from lada.hostinfo import host_info
+    body = dict(metrics)
+    body.setdefault("host", host_info())
+    return atomic_write_text(path, json.dumps(body, indent=2, sort_keys=True, default=str) + "\n")
 
 
 def numeric_items(metrics: Mapping[str, Any], clean: Any = None) -> dict[str, float]:

@@ -42,6 +42,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Mapping
 
+from lada.fileio import atomic_write_json
 from pipeline.dvcfile import (Stage, downstream_closure, load_stages, prune_lock, remove_outs, run_dvc, stale_stages, tool_env,
                               topological, upstream)
 
@@ -106,12 +107,9 @@ def save_times(path: Path, seconds: Mapping[str, float]) -> None:
     """Merge ``seconds`` into :data:`TIMES_FILE` (the stages that ran replace their old records)."""
     path = Path(path)
     merged = {**load_times(path), **{k: round(float(v), 1) for k, v in seconds.items()}}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps({"about": "seconds of each stage's commands in the last `lada repro` that ran it; "
-                               "the scheduler's priorities (pipeline/scheduler.py)",
-                               "seconds": dict(sorted(merged.items()))}, indent=1) + "\n")
-    tmp.replace(path)
+    atomic_write_json(path, {"about": "seconds of each stage's commands in the last `lada repro` that ran it; "
+                             "the scheduler's priorities (pipeline/scheduler.py)",
+                             "seconds": dict(sorted(merged.items()))}, indent=1, sort_keys=False)
 
 
 def expected_seconds(names: list[str], known: Mapping[str, float]) -> dict[str, float]:

@@ -24,3 +24,12 @@ dvc exp apply -q smoke             # the experiment's params.yaml, dvc.lock, rep
 echo "smoke repro: $(grep -c "^Running stage" "$work/repro.log") stages, $(( $(date +%s) - start )) s" \
      "in $work/repo (load average:$(uptime | sed 's/.*load average://'))"
 python scripts/check_reports.py "$work/repo"
+# The reproducibility contract's first half (docs/measurements.md): on one machine, the same commit
+# and params give the same numbers bit for bit. Table 1's learning chain runs a second time from the
+# same frames (its outputs removed; --no-run-cache, or DVC would restore them instead of running),
+# and every metric it reports must equal the first run's (wall-clock keys aside).
+again=(features@libero_goal pretrain@lada finetune@lada-libero eval_libero@lada)
+cp -r reports/metrics "$work/metrics.first"
+rm -rf data/features/libero_goal models/pretrain/lada models/finetune/lada-libero data/eval/libero/lada
+dvc repro -q --no-run-cache "${again[@]}"
+python scripts/compare_metrics.py "$work/metrics.first" reports/metrics --only "${again[@]}"

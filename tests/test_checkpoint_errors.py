@@ -113,3 +113,23 @@ def test_eval_validates_every_argument_in_one_line(finetuned, eval_cli, tmp_path
 def test_eval_with_good_arguments_and_checkpoint_gets_to_the_run(finetuned, eval_cli):
     r = eval_cli(finetuned, "--trials", "2", "--tasks", "0,9")
     assert isinstance(r.exception, _NoRun), (r.output, r.exception)
+
+
+@pytest.mark.parametrize("command", [
+    ["serve-policy", "--port", "0", "--checkpoint"],
+    ["embeddings", "--frames", ".", "--checkpoint"],
+])
+def test_every_command_that_loads_a_checkpoint_reports_a_bad_one_in_one_line(tmp_path, command):
+    """The installed `lada` entry point (pipeline.cli.app): a file that is not a checkpoint is
+    one line on stderr naming it, and exit 2 (issue 40: serve-policy printed a 20-line traceback)."""
+    import subprocess
+    bad = tmp_path / "model.pt"
+    bad.write_text("not a checkpoint\n")
+    (tmp_path / "params.yaml").write_text("pretrain: {heldout_fraction: 0.1, sources: {}}\n")
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", *command, str(bad)], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=120,
+                       env={**__import__("os").environ, "PYTHONPATH": str(Path(__file__).parents[1])})
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    ours = [ln for ln in r.stderr.splitlines() if ln.startswith("lada: ")]
+    assert len(ours) == 1 and str(bad) in ours[0], r.stderr[-2000:]
+    assert "Traceback" not in r.stderr

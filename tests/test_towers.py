@@ -193,3 +193,64 @@ def test_feature_root_with_augmentation_is_refused(cached):
     from lada.train import FinetuneConfig
     with pytest.raises(ValueError, match="cannot be augmented"):
         FinetuneConfig(sources={"x": "y"}, feature_root="data/features", augment={"enabled": True})
+
+
+SPATIAL = {**CFG, "image_pool": "spatial"}
+
+
+@pytest.fixture(scope="session")
+def spatial_model():
+    from lada.model import LadaModel, ModelConfig
+    torch.manual_seed(0)
+    return LadaModel(ModelConfig(**SPATIAL)).eval()
+
+
+def test_spatial_trunk_is_lite0_cut_after_its_last_block(spatial_model, wheels_model):
+    """image_pool: spatial keeps the same pretrained weights up to the last block: its (320, 4, 4)
+    map, average-pooled through the frozen head convolution, is the avg model's pooled feature."""
+    assert spatial_model.trunk_feature_dim == 320 * 4 * 4
+    x = spatial_model.preprocess(torch.randint(0, 256, (3, 128, 128, 3), dtype=torch.uint8,
+                                               generator=torch.Generator().manual_seed(2)))
+    fmap = spatial_model.trunk_image_features(x).view(3, 320, 4, 4)
+    ref = wheels_model.clip.visual.trunk
+    with torch.no_grad():
+        pooled = ref.bn2(ref.conv_head(fmap)).mean(dim=(2, 3))
+    assert torch.allclose(pooled, wheels_model.trunk_image_features(x), atol=1e-4)
+    assert not any(p.requires_grad for p in spatial_model.clip.visual.trunk.parameters())
+    assert all(p.requires_grad for p in spatial_model.clip.visual.head.parameters())
+
+
+def test_spatial_head_keeps_where_things_are(spatial_model):
+    """Two maps that hold the same features in swapped cells give one average but two spatial
+    embeddings; a cached (flattened) map and the live frame give the same embedding."""
+    g = torch.Generator().manual_seed(3)
+    a = torch.randn(1, 320, 4, 4, generator=g)
+    b = a.clone()
+    b[..., 0, 0], b[..., 3, 3] = a[..., 3, 3], a[..., 0, 0]
+    assert torch.allclose(a.mean(dim=(2, 3)), b.mean(dim=(2, 3)))
+    head = spatial_model.clip.visual.head
+    with torch.no_grad():
+        assert (head(a) - head(b)).abs().max().item() > 1e-3
+        frames = torch.randint(0, 256, (2, 128, 128, 3), dtype=torch.uint8, generator=g)
+        live = spatial_model.image_features(frames)
+        cached = spatial_model.image_features(spatial_model.trunk_image_features(spatial_model.preprocess(frames)))
+    assert live.shape == (2, spatial_model.embed_dim)
+    assert (live - cached).abs().max().item() < 1e-5
+    with pytest.raises(ValueError, match="cached trunk features"):
+        spatial_model.image_features(torch.zeros(2, 1280))
+
+
+def test_spatial_pool_needs_a_timm_tower_and_a_known_name():
+    from lada.model import ModelConfig
+    with pytest.raises(ValueError, match="image_pool: spatial needs a timm tower"):
+        ModelConfig(clip_model="lada-tiny-rn", image_pool="spatial")
+    with pytest.raises(ValueError, match="image_pool must be one of"):
+        ModelConfig(**{**CFG, "image_pool": "max"})
+
+
+def test_spatial_cache_is_keyed_by_the_pool(tmp_path, spatial_model, cached):
+    """A cache of pooled features is refused by a spatial model, naming the key that differs."""
+    from lada.data.features import FeatureCache, model_signature
+    root, _, _ = cached
+    with pytest.raises(ValueError, match="image_pool"):
+        FeatureCache({"fixture": root / "features" / "fixture"}, expect=model_signature(spatial_model))

@@ -247,8 +247,8 @@ def test_step_metrics_are_batched_and_all_reach_the_store_even_when_the_stage_fa
 
 def test_every_stage_command_opens_an_mlflow_run():
     """Each `lada <stage>` DVC runs is one MLflow run (`stage_run`, directly or through a helper);
-    `serve`, `serve-policy` and `repro` are drivers, not stages (repro opens the parent run; a policy
-    server is a long-lived process, not a tracked stage)."""
+    `serve`, `serve-policy`, `ui` and `repro` are drivers, not stages (repro opens the parent run; a
+    policy server and the MLflow UI are long-lived processes, not tracked stages)."""
     import importlib
     import inspect
     import pkgutil
@@ -272,7 +272,7 @@ def test_every_stage_command_opens_an_mlflow_run():
             found |= more
         helpers[info.name] = found
         for name, fn in getattr(mod, "COMMANDS", {}).items():
-            if name in ("serve", "serve-policy", "repro"):
+            if name in ("serve", "serve-policy", "ui", "repro"):
                 continue
             body = inspect.getsource(fn)
             if "stage_run(" not in body and not any(f"{h}(" in body for h in helpers[info.name]):
@@ -370,6 +370,33 @@ def test_the_experiment_opens_in_the_training_view_and_failures_carry_the_error(
         r = client.get_run(run.run_id)
         assert r.info.status == "FAILED" and "bad input" in r.data.tags.get("error", "")
     assert client.get_experiment_by_name("made-by-hand").experiment_id == old
+
+
+def test_ui_address_opens_the_experiment_in_classic_mode_on_its_training_runs(tmp_path, monkeypatch):
+    """MLflow 3's UI reads its mode from ``workflowType`` in the address, else the browser's stored
+    choice, else GenAI (its JS bundle: the kind tag alone does not decide a fresh browser's page):
+    the address `lada ui` prints names the mode, the experiment and the training-runs filter,
+    and the filter is one the store accepts."""
+    from urllib.parse import parse_qs, urlsplit
+
+    from mlflow.tracking import MlflowClient
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    monkeypatch.setenv("LADA_MLFLOW_EXPERIMENT", "ui-test")
+    MlflowClient(uri).create_experiment("someone-else")                 # ids are not always 1
+    address = T.ui_address("http://127.0.0.1:5123", uri)
+    exp = MlflowClient(uri).get_experiment_by_name("ui-test").experiment_id
+    route, _, query = urlsplit(address).fragment.partition("?")
+    assert address.startswith("http://127.0.0.1:5123/#/") and route == f"/experiments/{exp}/runs"
+    q = parse_qs(query)
+    assert q["workflowType"] == ["machine_learning"]
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    monkeypatch.delenv(T.PARENT_ENV, raising=False)
+    ids = {}
+    for stage in ("pretrain", "finetune", "eval_libero", "features"):
+        with T.stage_run(stage, "lada", {"seed": 0}, keys=["seed"]) as run:
+            ids[stage] = run.run_id
+    found = {r.info.run_id for r in MlflowClient(uri).search_runs([exp], filter_string=q["searchFilter"][0])}
+    assert found == {ids["pretrain"], ids["finetune"]}
 
 
 def test_with_tracking_off_a_stage_still_writes_its_dvc_outputs_and_touches_no_store(tmp_path, monkeypatch):

@@ -29,6 +29,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
+from lada.fileio import atomic_write_json
+
 FEATURES_FILE, META_FILE = "features.parquet", "meta.json"
 
 
@@ -43,7 +45,7 @@ def model_signature(model: Any) -> dict[str, Any]:
     d = describe(model.cfg.clip_model, model.cfg.pretrained)
     return {"clip_model": model.cfg.clip_model, "image_weights": (d.get("image") or {}).get("sha256"),
             "pretrained": model.cfg.pretrained, "image_size": int(model.image_size),
-            "feature_dim": int(model.trunk_feature_dim)}
+            "image_pool": model.cfg.image_pool, "feature_dim": int(model.trunk_feature_dim)}
 
 
 def compute_features(frames_dir: str | Path, model: Any, out_dir: str | Path, batch_size: int = 64,
@@ -102,9 +104,7 @@ def compute_features(frames_dir: str | Path, model: Any, out_dir: str | Path, ba
     tmp = out / f".{FEATURES_FILE}.tmp"
     pq.write_table(table, tmp, compression="zstd")
     os.replace(tmp, out / FEATURES_FILE)
-    tmp = out / f".{META_FILE}.tmp"
-    tmp.write_text(json.dumps(meta, indent=2) + "\n")
-    os.replace(tmp, out / META_FILE)
+    atomic_write_json(out / META_FILE, meta, sort_keys=False)
     return meta
 
 

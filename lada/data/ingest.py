@@ -25,6 +25,7 @@ import pyarrow.parquet as pq
 from lada.data.schema import FRAMES_SCHEMA
 from lada.data.oxe import ActionStats, EntryError, OxeEntry, check_schema, raw_action, to_canonical
 from lada.data.rlds import EpisodeError, RecordError, decode_image, open_dataset, read_episodes
+from lada.fileio import atomic_write, atomic_write_json
 from lada.hashing import file_sha256 as sha256
 
 
@@ -283,13 +284,7 @@ def ingest(source: str | os.PathLike, entry: OxeEntry, out_dir: str | os.PathLik
         **totals, "files": per_file, "parts": parts, "config": asdict(cfg),
         "schema": [f.name for f in FRAMES_SCHEMA],
     }
-    _atomic_text(out / "quarantine.jsonl", "".join(json.dumps(q, sort_keys=True) + "\n" for q in quarantine))
-    _atomic_text(out / "stats.json", json.dumps({name: stats.result()}, indent=2, sort_keys=True) + "\n")
-    _atomic_text(out / "manifest.json", json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    atomic_write(out / "quarantine.jsonl", "".join(json.dumps(q, sort_keys=True) + "\n" for q in quarantine))
+    atomic_write_json(out / "stats.json", {name: stats.result()})
+    atomic_write_json(out / "manifest.json", manifest)
     return manifest
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)

@@ -11,7 +11,6 @@ input, and ``label_manifest.json`` (sha256 of every part).
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 from pathlib import Path
@@ -23,6 +22,7 @@ import pyarrow.parquet as pq
 
 from lada.data.frames import LABELLED_SCHEMA, part_files
 from lada.data.ingest import sha256
+from lada.fileio import atomic_write, atomic_write_json
 from lada.primitives import Primitives, PrimitiveSpec, decompose, describe
 
 PRIMS = ("translation", "rotation", "gripper")
@@ -113,16 +113,14 @@ def label_frames(frames_dir: str | os.PathLike, out_dir: str | os.PathLike,
     vocab = {name: {prim: [{"id": i, "phrase": ph, "count": int(c[prim][i])}
                            for i, ph in enumerate(spec.vocab(prim))] for prim in PRIMS}
              for name, c in sorted(counts.items())}
-    _atomic(out / "vocab.json", json.dumps({"spec": spec.to_dict(), "datasets": vocab}, indent=1,
-                                           sort_keys=True) + "\n")
+    atomic_write_json(out / "vocab.json", {"spec": spec.to_dict(), "datasets": vocab}, indent=1)
     if (src / "stats.json").exists():
-        shutil.copyfile(src / "stats.json", out / ".stats.json.tmp")
-        os.replace(out / ".stats.json.tmp", out / "stats.json")
+        atomic_write(out / "stats.json", (src / "stats.json").read_bytes())
     if figure:
         histogram_png(counts, spec, out / "primitives.png")
     manifest = {"frames": str(src), "rows": int(sum(p["rows"] for p in parts)), "parts": parts,
                 "spec": spec.to_dict()}
-    _atomic(out / "label_manifest.json", json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    atomic_write_json(out / "label_manifest.json", manifest)
     return manifest
 
 
@@ -159,10 +157,4 @@ def histogram_png(counts: dict, spec: PrimitiveSpec, path: Path) -> None:
     tmp = path.with_name(f".{path.name}.tmp.png")
     fig.savefig(tmp, dpi=80, metadata={"Software": None})
     plt.close(fig)
-    os.replace(tmp, path)
-
-
-def _atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
     os.replace(tmp, path)

@@ -28,6 +28,7 @@ from lada.data.rlds_features import (
     decode_image, encode_example, encode_image, parse_features,
 )
 from lada.data.tfrecord_io import OnError, RecordError, RldsError, frame_record, iter_records, masked_crc32c
+from lada.fileio import atomic_write_json
 
 __all__ = [
     "DatasetDir", "DatasetLayoutError", "Episode", "EpisodeError", "FeatureSpec", "OnError",
@@ -228,8 +229,8 @@ class RldsWriter:
                             "name": "train", "numBytes": str(self._bytes),
                             "shardLengths": [str(x) for x in self._lengths]}],
                 "version": self.version}
-        _atomic_json(self.version_dir / "features.json", features)
-        _atomic_json(self.version_dir / "dataset_info.json", info)
+        atomic_write_json(self.version_dir / "features.json", features)
+        atomic_write_json(self.version_dir / "dataset_info.json", info)
         self._closed = True
         return info
 
@@ -251,9 +252,3 @@ class RldsWriter:
             self.close()
         else:
             self.abort()
-
-
-def _atomic_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)

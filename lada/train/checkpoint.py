@@ -100,21 +100,34 @@ def save(path: str | Path, payload: Mapping[str, Any]) -> Path:
     return path
 
 
+class CheckpointError(ValueError):
+    """A file that is not a readable LaDA checkpoint. The message is one line naming the file, so
+    a command that loads one reports it without a traceback (``pipeline.cli``)."""
+
+
+class CheckpointNotFound(CheckpointError, FileNotFoundError):
+    """No file at the checkpoint's path."""
+
+
 def load(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Read one of our checkpoints (``weights_only=True``: tensors and plain types only)."""
+    """Read one of our checkpoints (``weights_only=True``: tensors and plain types only); any file
+    that is not one raises :class:`CheckpointError`."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
+        raise CheckpointNotFound(f"checkpoint not found: {path}")
     try:
         ck = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # noqa: BLE001 - re-raised with the file named
-        raise ValueError(f"cannot read checkpoint {path}: {e}") from e
+        # torch's own message is a page long (weights_only advice); its type says enough
+        raise CheckpointError(f"cannot read checkpoint {path}: not a torch.save file of tensors and plain "
+                              f"types ({type(e).__name__} in torch.load)") from e
     if not isinstance(ck, dict) or ck.get("format") != FORMAT:
-        raise ValueError(f"{path} is not a LaDA checkpoint (format {ck.get('format') if isinstance(ck, dict) else type(ck)!r}, "
-                         f"expected {FORMAT!r})")
+        raise CheckpointError(f"{path} is not a LaDA checkpoint (format "
+                              f"{ck.get('format') if isinstance(ck, dict) else type(ck).__name__!r}, "
+                              f"expected {FORMAT!r})")
     for key in ("kind", "config", "model", "step"):
         if key not in ck:
-            raise ValueError(f"checkpoint {path} lacks the key {key!r}")
+            raise CheckpointError(f"checkpoint {path} lacks the key {key!r}")
     return ck
 
 

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import datetime as _dt
 import functools
-import json
 import os
 from pathlib import Path
 from typing import Any, Mapping, Optional
@@ -278,6 +277,7 @@ def eval(  # noqa: A001 -- the stage is called `lada eval`
         task_ids = {s: list(task_ids) for s in chosen}
     check_request(benchmark, variant, chosen, task_ids, n_trials, n_workers, params, checkpoint)
     with tracking.stage_run(stage, variant, params, keys=[k for k in ("profile", "eval") if k in params]) as run:
+        from lada.fileio import atomic_write_json
         from lada.sim.base import get_suite
 
         chosen_tasks = [t for s in chosen for t in get_suite(s)
@@ -288,9 +288,7 @@ def eval(  # noqa: A001 -- the stage is called `lada eval`
                   **({"policy_server": served} if served is not None else {}),
                   **provenance(params), "suites": chosen, "tasks": task_ids,
                   "trials_per_task": n_trials, "perturb": list(perturbations), **summary}
-        tmp = out / ".summary.json.tmp"
-        tmp.write_text(json.dumps(result, indent=2, sort_keys=True, default=str) + "\n")
-        os.replace(tmp, out / "summary.json")
+        atomic_write_json(out / "summary.json", result, default=str)
         run.log_metrics_json(metrics_path, result)
     typer.echo(f"{stage}@{variant}: overall {result['overall']['success_rate']:.3f} "
                f"over {result['overall']['episodes']} episodes -> {metrics_path}")

@@ -37,9 +37,9 @@ def features(
     if mcfg.freeze != "towers":
         # a profile that trains its towers (the paper's) has nothing to cache: the stage keeps the
         # DAG's shape and writes only what says so (no feature file, so no training can read one)
-        import json
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "meta.json").write_text(json.dumps({"cached": False, "reason": f"model.freeze is {mcfg.freeze!r}"}) + "\n")
+        from lada.fileio import atomic_write_json
+        atomic_write_json(out / "meta.json", {"cached": False, "reason": f"model.freeze is {mcfg.freeze!r}"},
+                          indent=None, sort_keys=False)
         from pipeline.outputs import write_metrics
         write_metrics(metrics or Path("reports/metrics") / f"features@{out.name}.json", {"cached": 0})
         typer.echo(f"{out.name}: nothing cached (model.freeze {mcfg.freeze!r}: the towers train end to end)")

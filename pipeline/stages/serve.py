@@ -42,4 +42,26 @@ def serve_policy(
                      int(max_message_mb * (1 << 20)))
 
 
-COMMANDS = {"serve-policy": serve_policy}
+def ui(
+    host: str = typer.Option("127.0.0.1", help="address the MLflow UI binds"),
+    port: int = typer.Option(5000, help="TCP port of the MLflow UI"),
+    print_only: bool = typer.Option(False, "--print-url", help="print the address and exit"),
+) -> None:
+    """The MLflow UI on the project's store, opened on the training runs (prints the address)."""
+    import os
+    import subprocess
+    import sys
+
+    from pipeline import tracking
+    uri = tracking.tracking_uri()
+    address = tracking.ui_address(f"http://{host}:{port}", uri)
+    typer.echo(address)
+    if print_only:
+        return
+    cmd = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri, "--host", host, "--port", str(port)]
+    if uri.startswith("sqlite:"):
+        cmd += ["--default-artifact-root", str(tracking.project_root() / "mlartifacts")]
+    raise typer.Exit(subprocess.call(cmd, env={**os.environ, "MLFLOW_DISABLE_TELEMETRY": "true"}))
+
+
+COMMANDS = {"serve-policy": serve_policy, "ui": ui}
