@@ -86,6 +86,7 @@ stages:
         - lada/data/frames.py
         - lada/data/schema.py
         - lada/model.py
+        - lada/obs_inputs.py
         - lada/model_configs
         - lada/towers.py
         - lada/fileio.py
@@ -111,6 +112,7 @@ stages:
         - lada/hashing.py
         - lada/fileio.py
         - lada/model.py
+        - lada/obs_inputs.py
         - lada/towers.py
         - lada/losses.py
         - lada/soft_labels.py
@@ -149,6 +151,7 @@ stages:
         - lada/hashing.py
         - lada/fileio.py
         - lada/model.py
+        - lada/obs_inputs.py
         - lada/towers.py
         - lada/losses.py
         - lada/soft_labels.py
@@ -285,6 +288,7 @@ stages:
         - lada/fileio.py
         - lada/stats.py
         - lada/model.py
+        - lada/obs_inputs.py
         - lada/towers.py
         - lada/data/features.py
         - lada/train
@@ -330,6 +334,7 @@ stages:
         - lada/stats.py
         - pipeline/stages/studies.py
         - lada/model.py
+        - lada/obs_inputs.py
         - lada/towers.py
         - lada/data/features.py
         - lada/train
@@ -369,6 +374,7 @@ stages:
         - lada/stats.py
         - pipeline/stages/studies.py
         - lada/model.py
+        - lada/obs_inputs.py
         - lada/towers.py
         - lada/data/features.py
         - lada/train
@@ -426,6 +432,7 @@ stages:
         - lada/fileio.py
         - lada/stats.py
         - lada/model.py
+        - lada/obs_inputs.py
         - lada/towers.py
         - lada/data/features.py
         - lada/train
@@ -465,6 +472,7 @@ stages:
         - lada/fileio.py
         - lada/stats.py
         - lada/model.py
+        - lada/obs_inputs.py
         - lada/towers.py
         - lada/data/features.py
         - lada/train
@@ -499,6 +507,7 @@ stages:
       - data/labelled
       - lada/embeddings.py
       - lada/model.py
+      - lada/obs_inputs.py
       - lada/towers.py
       - lada/data/features.py
       - lada/policy.py

@@ -26,6 +26,12 @@ model:                           # lada.model.ModelConfig
                                  # the trunk's features from data/features (`lada features`)
   image_pool: spatial            # the trunk's 4x4 map through a trainable projection (lada.model.
                                  # SpatialProjection) instead of its global average: which bowl, where
+  inputs: [image]                # observations the policy reads besides the instruction: image (the
+                                 # agentview frame, required), wrist_image (the wrist camera: needs
+                                 # `lada demos --wrist` frames), state (8-D eef pos, axis-angle, finger
+                                 # qpos); extra inputs are added to the image feature from zero-initialised
+                                 # heads and trained in fine-tuning only (lada.model.LadaModel.embed_obs)
+  state_dim: 8                   # length of the recorded robot state (lada.sim.scene_env.robot_state)
 
 # ---- rendering: one set of options for demonstrations and evaluation (training frames = eval frames)
 render:                          # lada.sim.render.RenderConfig; paper: both true (robosuite's defaults)

@@ -15,6 +15,9 @@ and the all-MiniLM-L6-v2 sentence encoder, both from registry wheels, :mod:`lada
 named in ``lada.towers.TOWERS``), an OpenCLIP tag or a local checkpoint path, or null (random
 init); nothing is downloaded unless a tag is asked for.
 
+``inputs`` (default ``("image",)``, the paper's (V_t, L_t)) may add the wrist camera's frame and
+the robot state, summed into the image feature before FiLM (:mod:`lada.obs_inputs`).
+
 ``freeze: towers`` freezes the two pretrained trunks (the timm network and the BERT encoder) and
 keeps their linear projections trainable: a frozen trunk's output is a pure function of the
 frame or string, so training reads it from a feature cache (``lada features``, see
@@ -35,6 +38,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from lada import obs_inputs
+from lada.obs_inputs import OBS_HEAD_PREFIXES, OBS_INPUTS  # noqa: F401  (re-exported)
 from lada.primitives import PrimitiveSpec
 
 _CONFIG_DIR = Path(__file__).parent / "model_configs"
@@ -63,8 +68,11 @@ class ModelConfig:
     freeze: str = "none"               # none | vision | text | all (both encoders) | towers (both trunks)
     image_pool: str = "avg"            # avg: the trunk's global pool | spatial: SpatialProjection
                                        # of its last block's map (timm towers only)
+    inputs: tuple[str, ...] = ("image",)   # observation inputs: image (required), wrist_image, state
+    state_dim: int = 8                 # robot state length: eef pos 3, eef axis-angle 3, finger qpos 2
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "inputs", obs_inputs.check_inputs(self.inputs, self.state_dim))
         if self.freeze not in FREEZE_CHOICES:
             raise ValueError(f"freeze must be one of {FREEZE_CHOICES}, got {self.freeze!r}")
         if self.image_pool not in IMAGE_POOLS:
@@ -93,7 +101,9 @@ class ModelConfig:
         return cls(**d)
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        d = asdict(self)
+        d["inputs"] = list(self.inputs)        # plain types in checkpoints; from_params takes the list back
+        return d
 
 
 class FiLM(nn.Module):
@@ -209,6 +219,7 @@ class LadaModel(nn.Module):
         self.heads = nn.ModuleDict({n: nn.Linear(e, k) for n, k in spec.sizes().items()})
         self.action_norm = nn.BatchNorm1d(e, affine=False)  # see predict_actions()
         self.action_head = mlp(e, cfg.hidden_dim, cfg.chunk * 7)
+        obs_inputs.build_heads(self, clip, e)    # last: other weights draw as an image-only model's
         self._freeze(cfg.freeze)
 
     @staticmethod
@@ -346,10 +357,19 @@ class LadaModel(nn.Module):
         ``trunk_image_features(preprocess(frame))`` and only the projection head runs here."""
         if x.dtype == torch.uint8:
             return self.encode_image(self.preprocess(x))
+        return self.clip.visual.head(self._cached(x, "image"))
+
+    def _cached(self, x: torch.Tensor, what: str) -> torch.Tensor:
+        """Cached trunk features (B, F), checked, in the model's dtype."""
         if x.ndim != 2 or self.towers is None or x.shape[1] != self.trunk_feature_dim:
-            raise ValueError(f"image features must be cached trunk features (B, {self.trunk_feature_dim}) "
+            raise ValueError(f"{what} features must be cached trunk features (B, {self.trunk_feature_dim}) "
                              f"of {self.cfg.clip_model}, got {x.dtype} {tuple(x.shape)}")
-        return self.clip.visual.head(x.to(self._mean.dtype))
+        return x.to(self._mean.dtype)
+
+    def wrist_features(self, x: torch.Tensor) -> torch.Tensor:
+        """Wrist uint8 frames (B, H, W, 3) or cached trunk features (B, F) -> (B, E): the shared
+        image trunk, then ``wrist_head`` (lada.obs_inputs)."""
+        return obs_inputs.wrist_features(self, x)
 
     def embed_texts(self, texts: list[str], trim: bool = False) -> torch.Tensor:   # B strings -> (B, E)
         """The text tower's features of B strings. With a frozen text trunk each distinct string's
@@ -374,8 +394,20 @@ class LadaModel(nn.Module):
         return enc.proj(torch.stack([memo[t] for t in texts]))
 
     def embed(self, images: torch.Tensor, texts: list[str]) -> torch.Tensor:
-        """A = MLP(FiLM(f_v(V), f_l(L))) from frames or cached features and B strings -> (B, E)."""
-        return self.adapter(self.fuse(self.image_features(images), self.embed_texts(texts)))
+        """A = MLP(FiLM(f_v(V), f_l(L))) from frames or cached features, B strings -> (B, E): :meth:`embed_obs`."""
+        return self.embed_obs(images, texts)
+
+    def embed_obs(self, images: torch.Tensor, texts: list[str], wrist: torch.Tensor | None = None,
+                  state: torch.Tensor | None = None, *, inputs: tuple[str, ...] | None = None) -> torch.Tensor:
+        """A = MLP(FiLM(f_v(V) + g_w(W) + g_s(s), f_l(L))) -> (B, E). ``wrist``: the wrist frames,
+        as ``images`` (B, H, W, 3) uint8 or cached (B, F); ``state``: (B, state_dim) standardised;
+        ``inputs``: which of ``cfg.inputs`` to read (default all; pretraining: ``("image",)``), a
+        missing one raises naming it. Summed, to keep E and start as the image-only model (the new
+        heads start at zero): lada.obs_inputs.add_inputs."""
+        v = self.image_features(images)                                     # (B, E)
+        if len(self.cfg.inputs) > 1 or (inputs is not None and tuple(inputs) != ("image",)):
+            v = obs_inputs.add_inputs(self, v, wrist, state, self.cfg.inputs if inputs is None else tuple(inputs))
+        return self.adapter(self.fuse(v, self.embed_texts(texts)))
 
     def encode_text(self, tokens: torch.Tensor, trim: bool = False) -> torch.Tensor:   # (B, L) -> (B, E)
         """A batch repeats a few instructions (a default LIBERO batch of 32 holds ~8), and each

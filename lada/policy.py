@@ -9,6 +9,14 @@ arm axis, one for the gripper; the checkpoint's ``clip_rt_vocabulary``), summed 
 the gripper is opened or closed at every step. It records its last gripper command (``gripper``,
 cleared by ``reset``); decoding never reads it.
 Both apply the evaluation-time centre crop matching the training augmentation.
+
+Observation inputs: a policy's ``inputs`` names what it reads besides the instruction, ``("image",)``
+(the agentview frame) unless the LaDA model was trained with more (``ModelConfig.inputs``): then
+``predict(image, instruction, wrist_image=..., state=...)`` needs the wrist camera's frame (H, W, 3)
+uint8 (not cropped: training does not augment it) and/or the 8-D robot state in the units the
+demonstrations recorded (lada.sim.scene_env.robot_state), standardised with the checkpoint's
+``state_stats``. A missing input is a ValueError naming it. The evaluator reads ``policy.inputs``
+(default ``("image",)``) to decide what to render and pass (lada.sim.episode).
 """
 
 from __future__ import annotations
@@ -50,18 +58,30 @@ def build_model(path: str | Path, device: str) -> tuple[Any, dict[str, Any], flo
     return model, ck, crop
 
 
-def _image_batch(image: np.ndarray, device: str) -> torch.Tensor:
+def _image_batch(image: np.ndarray, device: str, name: str = "image") -> torch.Tensor:
     img = np.asarray(image)
     if img.dtype != np.uint8 or img.ndim != 3 or img.shape[-1] != 3:
-        raise ValueError(f"image must be uint8 (H, W, 3), got {img.dtype} {img.shape}")
+        raise ValueError(f"{name} must be uint8 (H, W, 3), got {img.dtype} {img.shape}")
     return torch.from_numpy(np.ascontiguousarray(img))[None].to(device)
 
 
-def _image_stack(images: np.ndarray, n: int, device: str) -> torch.Tensor:
+def _image_stack(images: np.ndarray, n: int, device: str, name: str = "images") -> torch.Tensor:
     imgs = np.asarray(images)
     if imgs.dtype != np.uint8 or imgs.ndim != 4 or imgs.shape[-1] != 3 or imgs.shape[0] != n:
-        raise ValueError(f"images must be uint8 (B, H, W, 3) with B = {n} instructions, got {imgs.dtype} {imgs.shape}")
+        raise ValueError(f"{name} must be uint8 (B, H, W, 3) with B = {n} instructions, got {imgs.dtype} {imgs.shape}")
     return torch.from_numpy(np.ascontiguousarray(imgs)).to(device)
+
+
+def checkpoint_inputs(path: str | Path) -> tuple[str, ...]:
+    """The observation inputs the policy of a checkpoint reads: its model's ``inputs`` (a
+    checkpoint written before they existed: ``("image",)``), the image only for a family that
+    reads no other (CLIP-RT*). What the evaluator must render (lada.sim.episode.factory_inputs)."""
+    from lada.model import ModelConfig
+    from lada.train import checkpoint as C
+    ck = C.load(path)
+    family = checkpoint_family(ck)
+    inputs = ModelConfig.from_params(dict(ck["config"]["model"], pretrained=None)).inputs
+    return family.inputs(inputs) if family is not None else inputs
 
 
 def _to_space(canonical: np.ndarray, space: str) -> np.ndarray:
@@ -74,44 +94,82 @@ def _to_space(canonical: np.ndarray, space: str) -> np.ndarray:
 
 
 class LadaPolicy:
-    """A fine-tuned LaDA model: (H, W, 3) uint8 image + instruction -> (K, 7) actions."""
+    """A fine-tuned LaDA model: (H, W, 3) uint8 image + instruction (+ the wrist frame and robot
+    state where its model reads them, ``inputs``) -> (K, 7) actions."""
 
     def __init__(self, model: Any, normalizer: Any, crop_scale: float, action_space: str = "osc_pose",
-                 device: str = "cpu") -> None:
+                 device: str = "cpu", state_normalizer: Any = None) -> None:
         if action_space not in ACTION_SPACES:
             raise ValueError(f"action_space must be one of {ACTION_SPACES}, got {action_space!r}")
         self.model, self.normalizer, self.crop_scale = model, normalizer, crop_scale
         self.action_space, self.device = action_space, device
         self.chunk = model.cfg.chunk
+        self.inputs: tuple[str, ...] = tuple(model.cfg.inputs)
+        if "state" in self.inputs and state_normalizer is None:
+            raise ValueError("LadaPolicy: the model reads state and no state_stats were given (state_normalizer)")
+        self.state_normalizer = state_normalizer
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, action_space: str = "osc_pose", device: str = "cpu") -> "LadaPolicy":
-        from lada.train.normalize import ActionNormalizer
+        from lada.train.normalize import ActionNormalizer, StateNormalizer
         model, ck, crop = build_model(path, device)
         if ck["kind"] != "finetune" or not _trained_for(ck, cls):
             raise ValueError(f"{path}: LadaPolicy needs an L1 fine-tuning checkpoint (kind {ck['kind']!r}, "
                              f"objective {ck.get('objective_name')!r}); CLIP-RT* checkpoints load with ClipRtPolicy")
-        return cls(model, ActionNormalizer(ck["action_stats"], ck["normalization"]), crop, action_space, device)
+        state_norm = None
+        if "state" in model.cfg.inputs:
+            if not ck.get("state_stats"):
+                raise ValueError(f"{path}: the model reads state and the checkpoint has no 'state_stats'")
+            state_norm = StateNormalizer(ck["state_stats"])
+        return cls(model, ActionNormalizer(ck["action_stats"], ck["normalization"]), crop, action_space, device,
+                   state_normalizer=state_norm)
+
+    def _obs(self, n: int, wrist: Any, state: Any, single: bool) -> dict[str, torch.Tensor]:
+        """The ``embed_obs`` keywords of n queries: the wrist frames (n, H, W, 3) uint8 and the
+        standardised states (n, D), each only where the model reads it (ValueError if not given)."""
+        out: dict[str, torch.Tensor] = {}
+        if "wrist_image" in self.inputs:
+            if wrist is None:
+                raise ValueError("LadaPolicy: the model reads wrist_image (model.inputs) and none was given")
+            out["wrist"] = (_image_batch(wrist, self.device, "wrist_image") if single
+                            else _image_stack(wrist, n, self.device, "wrist_images"))
+        if "state" in self.inputs:
+            if state is None:
+                raise ValueError("LadaPolicy: the model reads state (model.inputs) and none was given")
+            s = np.asarray(state, dtype=np.float32)
+            s = s[None] if single else s
+            d = self.model.cfg.state_dim
+            if s.shape != (n, d) or not np.isfinite(s).all():
+                want = (d,) if single else (n, d)
+                raise ValueError(f"state must be {want} finite numbers, got shape {np.asarray(state).shape}")
+            out["state"] = torch.from_numpy(self.state_normalizer.normalize(s)).to(self.device)
+        return out
 
     @torch.no_grad()
-    def predict(self, image: np.ndarray, instruction: str) -> np.ndarray:
-        """(H, W, 3) uint8, str -> (K, 7) float32 actions in ``action_space`` units."""
+    def predict(self, image: np.ndarray, instruction: str, wrist_image: np.ndarray | None = None,
+                state: np.ndarray | None = None) -> np.ndarray:
+        """(H, W, 3) uint8, str (, wrist (H', W', 3) uint8, state (D,)) -> (K, 7) float32 actions in
+        ``action_space`` units. The wrist frame and state are read only where the model reads them."""
         from lada.train.augment import center_crop
         x = center_crop(_image_batch(image, self.device), self.crop_scale)
         m = self.model
-        A = m.embed(x, [instruction])
+        obs = self._obs(1, wrist_image, state, single=True)
+        A = m.embed_obs(x, [instruction], **obs) if obs else m.embed(x, [instruction])
         y = m.predict_actions(A)[0].float().cpu().numpy()                  # (K, 7) normalised
         return _to_space(self.normalizer.unnormalize(y), self.action_space)
 
     @torch.no_grad()
-    def predict_batch(self, images: np.ndarray, instructions: list[str]) -> np.ndarray:
-        """(B, H, W, 3) uint8, B instructions -> (B, K, 7) float32: :meth:`predict` of each row, in
-        one forward pass (the model is in eval mode: rows do not interact)."""
+    def predict_batch(self, images: np.ndarray, instructions: list[str], wrist_images: np.ndarray | None = None,
+                      states: np.ndarray | None = None) -> np.ndarray:
+        """(B, H, W, 3) uint8, B instructions (, wrist (B, H', W', 3), states (B, D)) -> (B, K, 7)
+        float32: :meth:`predict` of each row, in one forward pass (the model is in eval mode: rows
+        do not interact)."""
         from lada.train.augment import center_crop
         instructions = list(instructions)
         x = center_crop(_image_stack(images, len(instructions), self.device), self.crop_scale)
         m = self.model
-        A = m.embed(x, list(instructions))
+        obs = self._obs(len(instructions), wrist_images, states, single=False)
+        A = m.embed_obs(x, list(instructions), **obs) if obs else m.embed(x, list(instructions))
         y = m.predict_actions(A).float().cpu().numpy()                     # (B, K, 7) normalised
         return _to_space(self.normalizer.unnormalize(y), self.action_space)
 
@@ -129,6 +187,7 @@ class ClipRtPolicy:
     siblings' queries with one image-tower forward (the evaluator's ``lada.sim.pool.Runner`` does both)."""
 
     TEXT_CACHE_SIZE = 4096                          # distinct instruction strings kept, then cleared
+    inputs: tuple[str, ...] = ("image",)            # the published baseline sees the agentview frame only
 
     def __init__(self, model: Any, crop_scale: float, action_space: str = "osc_pose", repeat: int = 1,
                  device: str = "cpu", *, vocabulary: Any) -> None:
@@ -243,6 +302,11 @@ def load_policy(path: str | Path, action_space: str = "osc_pose", device: str = 
         raise C.CheckpointError(f"{path}: cannot build a {cls.__name__} from it ({first})") from e
 
 
+# the evaluator asks a ``functools.partial(load_policy, path)`` factory what its policy reads, to
+# render the wrist camera for it (lada.sim.episode.factory_inputs)
+load_policy.inputs_of = lambda path, *a, **k: checkpoint_inputs(path)   # type: ignore[attr-defined]
+
+
 class PolicyFactory:
     """Picklable zero-argument factory for ``lada.sim.rollout.evaluate``: each worker process
     rebuilds the policy from the checkpoint file."""
@@ -258,6 +322,10 @@ class PolicyFactory:
 
     def __call__(self) -> LadaPolicy | ClipRtPolicy:
         return load_policy(self.path, self.action_space, self.device)
+
+    def inputs(self) -> tuple[str, ...]:
+        """The observation inputs the policy reads (the evaluator renders the wrist camera for it)."""
+        return checkpoint_inputs(self.path)
 
 
 class ReplayPolicy:

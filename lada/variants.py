@@ -37,9 +37,10 @@ def _clip_rt_prompt(instructions: list[str]) -> list[str]:
     return prompted(instructions)
 
 
-def _action_embedding(model: Any, images: Any, texts: list[str]) -> Any:
-    """LaDA's action embedding A: the instruction-conditioned (FiLM) image features through the adapter."""
-    return model.embed(images, texts)
+def _action_embedding(model: Any, images: Any, texts: list[str], **obs: Any) -> Any:
+    """LaDA's action embedding A: the instruction-conditioned (FiLM) image features through the
+    adapter; ``obs``: the other observation inputs (``LadaModel.embed_obs`` keywords)."""
+    return model.embed_obs(images, texts, **obs) if obs else model.embed(images, texts)
 
 
 def _clip_rt_context(model: Any, images: Any, texts: list[str]) -> Any:
@@ -54,6 +55,9 @@ def _import(path: str) -> Any:
 
 
 _LOGIT = ("clip.logit_scale", "clip.logit_bias")      # CLIP's own contrastive scale: never trained
+# the heads of the optional observation inputs (lada.model.OBS_HEAD_PREFIXES): pretraining learns the
+# action representation from (V_t, L_t) only, and CLIP-RT* never reads them, so they stay frozen there
+_OBS_HEADS = ("wrist_head.", "state_proj.")
 # the classes the registry names live in modules that import it: referred to by "module:Class"
 PRETRAIN_OBJECTIVE = "lada.train.objectives:PretrainObjective"
 
@@ -71,6 +75,9 @@ class Family:
     policy: str                         # "module:Class" of the evaluation / serving policy
     pretrain_frozen: tuple[str, ...]    # parameter-name prefixes of the model that pretraining freezes
     finetune_frozen: tuple[str, ...]    # ... and that fine-tuning freezes
+    # reads the model's optional observation inputs (ModelConfig.inputs: wrist_image, state) in
+    # fine-tuning, evaluation and serving; False: the agentview frame and the instruction only
+    reads_inputs: bool = False
 
     @property
     def batch_extras(self) -> tuple[str, ...]:
@@ -84,9 +91,17 @@ class Family:
         """The loss term fine-tuning minimises."""
         return "L_CL" if self.motion_classes else "L1"
 
-    def embed(self, model: Any, images: Any, instructions: list[str]) -> Any:
-        """(n, H, W, 3) uint8 images, n instructions -> (n, E): A for LaDA, the context for CLIP-RT*."""
+    def embed(self, model: Any, images: Any, instructions: list[str], **obs: Any) -> Any:
+        """(n, H, W, 3) uint8 images, n instructions -> (n, E): A for LaDA, the context for CLIP-RT*.
+        ``obs``: ``LadaModel.embed_obs`` keywords (``wrist``, ``state``, ``inputs``), passed on
+        where the family reads the optional inputs and dropped where it does not."""
+        if obs and self.reads_inputs:
+            return self.embedding(model, images, self.prompt(instructions), **obs)
         return self.embedding(model, images, self.prompt(instructions))
+
+    def inputs(self, model_inputs: tuple[str, ...]) -> tuple[str, ...]:
+        """The observation inputs this family's models read, of a model's ``cfg.inputs``."""
+        return tuple(model_inputs) if self.reads_inputs else ("image",)
 
     def policy_class(self) -> type:
         return _import(self.policy)
@@ -95,13 +110,14 @@ class Family:
 LADA_FAMILY = Family(
     name="lada", finetune_objective="l1", motion_classes=False, prompt=_bare, embedding=_action_embedding,
     policy="lada.policy:LadaPolicy",
-    pretrain_frozen=("action_head.", *_LOGIT),       # pretraining never trains the action head
-    finetune_frozen=("heads.", *_LOGIT))             # fine-tuning never trains the primitive heads
+    pretrain_frozen=("action_head.", *_OBS_HEADS, *_LOGIT),   # pretraining never trains the action head
+    finetune_frozen=("heads.", *_LOGIT),             # fine-tuning never trains the primitive heads
+    reads_inputs=True)
 CLIP_RT_FAMILY = Family(
     name="clip_rt", finetune_objective="clip_rt", motion_classes=True, prompt=_clip_rt_prompt,
     embedding=_clip_rt_context, policy="lada.policy:ClipRtPolicy",
-    pretrain_frozen=("action_head.", "heads.", "film.", "adapter.", *_LOGIT),
-    finetune_frozen=("action_head.", "heads.", "film.", "adapter.", *_LOGIT))
+    pretrain_frozen=("action_head.", "heads.", "film.", "adapter.", *_OBS_HEADS, *_LOGIT),
+    finetune_frozen=("action_head.", "heads.", "film.", "adapter.", *_OBS_HEADS, *_LOGIT))
 
 # FinetuneConfig.objective -> its family, in the order configs list them
 FINETUNE_OBJECTIVES: dict[str, Family] = {f.finetune_objective: f for f in (LADA_FAMILY, CLIP_RT_FAMILY)}

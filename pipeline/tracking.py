@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
-from pipeline import outputs
+from pipeline import outputs, tagging
 from pipeline.params import dvc_experiment, flatten, git_info, params_hash, select
 
 os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
@@ -162,37 +162,6 @@ def _get_or_create_experiment(uri: str) -> str:
         raise TrackingStoreUnavailable(f"MLflow tracking store {uri} failed: {e}") from e
 
 
-# the runs a reader opens first: the training stages (their curves, checkpoints and held-out metrics)
-TRAINING_RUNS_FILTER = "tags.role = 'training'"
-_DATA_STAGES = ("demos", "ingest", "label", "features")
-
-
-def stage_role(stage: str) -> str:
-    """The ``role`` tag of a stage's run, for filtering the runs table (MLflow's search has no IN
-    on tags): training | evaluation | data | report."""
-    if stage in ("pretrain", "finetune"):
-        return "training"
-    if stage in _DATA_STAGES:
-        return "data"
-    if stage.startswith("eval") or stage in ("experts_robustness", "mimicgen_multitask"):
-        return "evaluation"
-    return "report"
-
-
-def ui_address(base: str = "http://127.0.0.1:5000", uri: str | None = None) -> str:
-    """The MLflow UI address that opens the project's experiment on its training runs.
-
-    MLflow 3's UI opens an experiment in "GenAI" mode (traces, "Send your first trace") unless the
-    browser already chose otherwise: its mode is ``workflowType`` in the address, else the
-    browser's stored choice, else GenAI, whatever the experiment's kind tag says. The address
-    names ``workflowType=machine_learning`` and filters the runs table to the training stages."""
-    from urllib.parse import urlencode
-    uri = uri or tracking_uri()
-    exp = _experiment_id(uri)
-    query = urlencode({"workflowType": "machine_learning", "searchFilter": TRAINING_RUNS_FILTER})
-    return f"{base.rstrip('/')}/#/experiments/{exp}/runs?{query}"
-
-
 def _key(k: str) -> str:
     return _BAD_KEY.sub("_", k)
 
@@ -206,17 +175,6 @@ def enabled() -> bool:
     """Tracking is on unless ``LADA_TRACKING`` is ``0``/``off``/``false``: then a stage still
     writes every DVC output (:mod:`pipeline.outputs`) and nothing reaches MLflow."""
     return os.environ.get(TRACKING_ENV, "1").strip().lower() not in ("0", "off", "false", "no")
-
-
-def host_tags() -> dict[str, str]:
-    """The run's machine as MLflow tags, so the UI can filter by it (``tags.`lada.host.cpu_model```);
-    the metrics JSON holds the whole :func:`lada.hostinfo.host_info`, BLAS kernel included."""
-    from lada.hostinfo import host_info
-    h = host_info()
-    return {"lada.host.cpu_model": str(h["cpu_model"])[:_PARAM_VALUE_MAX],
-            "lada.host.simd": ",".join(h["cpu_simd_flags"]) or "-",
-            "lada.host.torch_cpu": str(h["torch"].get("cpu_capability", "-")),
-            "lada.host.mujoco": str(h["packages"].get("mujoco"))}
 
 
 @dataclass
@@ -342,7 +300,7 @@ def run_tags(stage: str, item: str | None, params: Mapping[str, Any], keys: list
     g = git_info()
     tags = {
         "stage": stage,
-        "role": stage_role(stage),
+        "role": tagging.stage_role(stage),
         "item": item or "",
         "git.commit": g.commit,
         "git.dirty": str(g.dirty).lower(),
@@ -386,7 +344,7 @@ def stage_run(stage: str, item: str | None, params: Mapping[str, Any], parent: s
     mlflow.set_tracking_uri(uri)
     close_stale_runs(uri, exp, name)
     tags = {**run_tags(stage, item, params, keys, parent), PID_TAG: str(os.getpid()), HOST_TAG: socket.gethostname(),
-            **host_tags()}
+            **tagging.host_tags()}
     active = mlflow.start_run(experiment_id=exp, run_name=name, tags=tags)
     status, error = "FAILED", None
     try:

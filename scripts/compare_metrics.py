@@ -4,7 +4,8 @@
 
 Same commit, same params, same machine: every number a stage reports must be bit-identical
 (docs/measurements.md, "Reproducibility contract"). What a run measures of itself, not of the
-method, is left out: wall-clock seconds and rates (``seconds``, ``*_per_s``), dates and ``host``. Exit 1, listing each differing key, when any number differs or
+method, is left out: wall-clock seconds and rates (``seconds``, ``*_per_s``), dates, ``host``
+and the git ``dirty`` flag (a `dvc exp run` workspace and the applied checkout differ in it). Exit 1, listing each differing key, when any number differs or
 a file is missing on one side; 0 otherwise.
 """
 
@@ -19,7 +20,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 # keys that measure the run itself (time, speed, where it ran), matched against each leaf's dotted path
-VOLATILE = re.compile(r"(^|\.)(seconds|\w+_seconds|wall_s|elapsed_s|date|\w+_per_s|host)(\.|$)")
+VOLATILE = re.compile(r"(^|\.)(seconds|\w+_seconds|wall_s|elapsed_s|date|\w+_per_s|host|dirty)(\.|$)")
 
 
 def leaves(obj: Any, prefix: str = "") -> Iterator[tuple[str, Any]]:

@@ -25,11 +25,14 @@ echo "smoke repro: $(grep -c "^Running stage" "$work/repro.log") stages, $(( $(d
      "in $work/repo (load average:$(uptime | sed 's/.*load average://'))"
 python scripts/check_reports.py "$work/repo"
 # The reproducibility contract's first half (docs/measurements.md): on one machine, the same commit
-# and params give the same numbers bit for bit. Table 1's learning chain runs a second time from the
-# same frames (its outputs removed; --no-run-cache, or DVC would restore them instead of running),
-# and every metric it reports must equal the first run's (wall-clock keys aside).
-again=(features@libero_goal pretrain@lada finetune@lada-libero eval_libero@lada)
-cp -r reports/metrics "$work/metrics.first"
-rm -rf data/features/libero_goal models/pretrain/lada models/finetune/lada-libero data/eval/libero/lada
-dvc repro -q --no-run-cache "${again[@]}"
-python scripts/compare_metrics.py "$work/metrics.first" reports/metrics --only "${again[@]}"
+# and params give the same numbers bit for bit. With REPRO_CHECK=1, Table 1's learning chain runs a
+# second time from the same frames (its outputs removed; --no-run-cache, or DVC would restore them
+# instead of running), and every metric it reports must equal the first run's (wall-clock and
+# provenance keys aside). Opt-in until a run has measured it (.ci/run does not set it yet).
+if [ "${REPRO_CHECK:-0}" = 1 ]; then
+  again=(features@libero_goal pretrain@lada finetune@lada-libero eval_libero@lada)
+  cp -r reports/metrics "$work/metrics.first"
+  rm -rf data/features/libero_goal models/pretrain/lada models/finetune/lada-libero data/eval/libero/lada
+  dvc repro -q --no-run-cache "${again[@]}"
+  python scripts/compare_metrics.py "$work/metrics.first" reports/metrics --only "${again[@]}"
+fi

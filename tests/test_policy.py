@@ -10,27 +10,19 @@ import pytest
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from train_fixtures import FinetuneItems  # noqa: E402
+from train_fixtures import FinetuneItems, record_finetune_objectives  # noqa: E402
 
 from lada.actions import canonical_to_osc  # noqa: E402
 from lada.policy import ClipRtPolicy, LadaPolicy, load_policy  # noqa: E402
 from lada.sim.base import Policy  # noqa: E402
 from lada.train import FinetuneConfig, finetune  # noqa: E402
-from lada.train import finetuning  # noqa: E402
 
 torch.set_num_threads(1)
 TINY = dict(batch_size=8, steps=2, eval_every=100, eval_batches=1, checkpoint_every=100, optim={"warmup_steps": 1})
 
 
 def _train(tmp_path, monkeypatch, objective):
-    made = []
-
-    class Recording(finetuning.FinetuneObjective):
-        def __init__(self, *a, **k):
-            super().__init__(*a, **k)
-            made.append(self)
-
-    monkeypatch.setattr(finetuning, "FinetuneObjective", Recording)
+    made = record_finetune_objectives(monkeypatch)
     finetune(FinetuneConfig(objective=objective, model={"chunk": 4}, **TINY), tmp_path,
              train_data=FinetuneItems(16, chunk=4), heldout_data=FinetuneItems(8, chunk=4, seed=1))
     return made[0]

@@ -27,7 +27,7 @@ import torch
 from websockets.sync.client import connect
 
 sys.path.insert(0, str(Path(__file__).parent))
-from train_fixtures import FinetuneItems  # noqa: E402
+from train_fixtures import FinetuneItems, random_obs_checkpoint  # noqa: E402
 
 from lada.policy import load_policy  # noqa: E402
 from lada.serve import PolicyClient, PolicyClientFactory, PolicyServerError, wait_ready  # noqa: E402
@@ -474,6 +474,184 @@ def test_evaluation_through_the_server_equals_in_process(checkpoints, objective,
                 for name in ("ck", "url")}
         assert rows["ck"] == rows["url"] == recs["local"]
         assert by[ck]["overall"] == by[url]["overall"]
+
+
+# -- observation inputs beyond the agentview frame (openpi's LIBERO-example keys) ------------------------
+
+OBS = ("image", "wrist_image", "state")
+
+
+@pytest.fixture(scope="module")
+def obs_checkpoint(tmp_path_factory):
+    """A random tiny LaDA model reading the agentview frame, the wrist frame and the robot state."""
+    return random_obs_checkpoint(tmp_path_factory.mktemp("obs") / "lada-libero" / "model.pt", OBS)
+
+
+def _state(seed):
+    return (np.random.default_rng(seed).normal(0, 0.1, 8) + np.arange(8) * 0.1).astype(np.float32)
+
+
+def test_a_policy_reading_wrist_and_state_is_served_as_it_answers_in_process(obs_checkpoint, checkpoints):
+    ref = load_policy(obs_checkpoint)
+    assert ref.inputs == OBS
+    with running(obs_checkpoint) as (server, url), PolicyClient(url) as client:
+        m = client.metadata
+        assert m["inputs"] == list(OBS) and client.inputs == OBS
+        assert set(m["observation_keys"]) == {"observation/image", "observation/wrist_image", "observation/state", "prompt"}
+        assert "axis-angle" in m["observation_keys"]["observation/state"]
+        for i, (im, wr) in enumerate(zip(_images(3), _images(3, seed=5, size=48))):
+            got = client.predict(im, "open the drawer", wrist_image=wr, state=_state(i))
+            np.testing.assert_array_equal(got, ref.predict(im, "open the drawer", wrist_image=wr, state=_state(i)))
+        # openpi's LIBERO client sends the state as float64 too
+        np.testing.assert_array_equal(client.predict(im, "x", wrist_image=wr, state=_state(0).astype(np.float64)),
+                                      ref.predict(im, "x", wrist_image=wr, state=_state(0)))
+        good = {"observation/image": _images(1)[0], "observation/wrist_image": _images(1)[0],
+                "observation/state": _state(0), "prompt": "x"}
+        for drop, match in (("observation/wrist_image", "missing"), ("observation/state", "missing")):
+            with pytest.raises(PolicyServerError, match=match):
+                client._call({k: v for k, v in good.items() if k != drop})
+        for key, bad, match in (("observation/state", np.zeros(7, np.float32), r"shape \(8,\)"),
+                                ("observation/state", np.array(["a"] * 8), "numbers"),
+                                ("observation/state", np.full(8, np.nan, np.float32), "finite"),
+                                ("observation/wrist_image", np.zeros((8, 8), np.uint8), r"\(H, W, 3\)")):
+            with pytest.raises(PolicyServerError, match=match):
+                client._call({**good, key: bad})
+        assert client.predict(im, "x", wrist_image=wr, state=_state(1)).shape == (4, 7)   # still serving
+    # requests of two wrist-frame shapes in one batch: each as its own predict
+    served = ServedPolicy(load_policy(obs_checkpoint))
+    ims, wrs = _images(4), _images(2, seed=1) + _images(2, seed=2, size=40)
+    extras = [{"wrist_image": w, "state": _state(i)} for i, w in enumerate(wrs)]
+    got = served.infer_batch(ims, ["open the drawer"] * 4, [Session() for _ in ims], extras)
+    for g, im, e in zip(got, ims, extras):
+        _same_actions(g, ref.predict(im, "open the drawer", **e))
+    # an image-only policy's server ignores the keys it does not read (an openpi client sends all)
+    plain = load_policy(checkpoints["l1"])
+    with running(checkpoints["l1"]) as (server, url), PolicyClient(url) as client:
+        assert client.metadata["inputs"] == ["image"] and client.inputs == ("image",)
+        np.testing.assert_array_equal(client.predict(im, "x", wrist_image=wr, state=_state(0)), plain.predict(im, "x"))
+
+
+class _Logged:
+    """A factory whose policy logs (frame sha256s, state, actions) of every query and passes on what
+    the wrapped policy reads: two evaluations that log the same saw and did the same."""
+
+    def __init__(self, inner, log):
+        self.inner, self.log = inner, log
+
+    def inputs(self):
+        from lada.sim.episode import factory_inputs
+        return factory_inputs(self.inner)
+
+    def __call__(self):
+        from lada.sim.episode import policy_inputs
+        policy, log = self.inner(), self.log
+
+        def sha(a):
+            return hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
+
+        class Logged:
+            inputs = policy_inputs(policy)
+
+            def predict(self, image, instruction, **extras):
+                a = np.asarray(policy.predict(image, instruction, **extras))
+                log.append((sha(image), sha(extras["wrist_image"]), extras["state"].tolist(), a.copy()))
+                return a
+
+            def reset(self):
+                getattr(policy, "reset", lambda: None)()
+
+        return Logged()
+
+
+class _SceneEnv:
+    """A fake scene for the fast test: random frames and a state indexed by a position that the
+    commanded x motion moves; the wrist camera only with ``wrist=True``."""
+
+    FRAMES = np.random.default_rng(3).integers(0, 256, (16, 64, 64, 3), dtype=np.uint8)
+
+    def __init__(self, task, wrist=False, **render_options):
+        self.wrist = wrist
+
+    def reset(self, init_index):
+        self.x = float(init_index)
+
+    def step(self, action):
+        self.x += 1.0 + 4.0 * float(np.asarray(action)[0])
+        return self.x >= 9.0
+
+    def render(self):
+        k = int(abs(self.x) * 3) % 16
+        views = {"agentview": self.FRAMES[k]}
+        if self.wrist:
+            views["robot0_eye_in_hand"] = self.FRAMES[(k * 5 + 1) % 16]
+        return views
+
+    def robot_state(self):
+        return (np.arange(8) * 0.1 + self.x * 0.01).astype(np.float32)
+
+    def close(self):
+        pass
+
+
+def test_evaluation_of_a_wrist_and_state_policy_through_the_server_equals_in_process(obs_checkpoint, tmp_path,
+                                                                                      monkeypatch):
+    import functools
+
+    from lada.sim import pool
+    from lada.sim.base import EvalProtocol, TaskSpec
+    from lada.sim.rollout import evaluate, read_records
+
+    monkeypatch.setattr("lada.sim.base.make_env", _SceneEnv)
+    proto = EvalProtocol(max_steps=24, num_wait_steps=1, image_size=64, action_chunk=4)
+    tasks = [TaskSpec("fake_scene", t, f"task{t}", "open the drawer", 3, proto) for t in range(2)]
+    keep = ("suite", "task_id", "init_index", "seed", "success", "steps", "failure_reason")
+    logs, recs, protos = {"local": [], "served": []}, {}, {}
+    try:
+        with running(obs_checkpoint) as (server, url):
+            for name, inner in (("local", functools.partial(load_policy, str(obs_checkpoint))),
+                                ("served", PolicyClientFactory(url))):
+                out = evaluate(_Logged(inner, logs[name]), tasks, None, workers=0,
+                               out_parquet=tmp_path / f"{name}.parquet", inits=[0, 1, 2])
+                recs[name] = sorted(tuple(r[k] for k in keep) for r in read_records(tmp_path / f"{name}.parquet"))
+                protos[name] = out["protocol"]
+    finally:
+        for cache in pool.LOCAL_CACHES:
+            if cache.key is not None and cache.key[0] == "fake_scene":
+                cache.drop()
+    assert recs["local"] == recs["served"] and len(recs["local"]) == 6
+    assert protos["local"] == protos["served"] and protos["local"]["fake_scene"]["wrist"] is True
+    assert len(logs["local"]) == len(logs["served"]) > 6
+    assert len({h for _, h, _, _ in logs["local"]}) > 1                          # the wrist frames vary
+    for (i1, w1, s1, a1), (i2, w2, s2, a2) in zip(logs["local"], logs["served"]):
+        assert (i1, w1, s1) == (i2, w2, s2)
+        np.testing.assert_array_equal(a1, a2)
+
+
+@pytest.mark.slow
+def test_libero_evaluation_of_a_wrist_and_state_policy_through_the_server_equals_in_process(obs_checkpoint, tmp_path):
+    import functools
+
+    from lada.sim.base import get_suite
+    from lada.sim.rollout import evaluate, read_records
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    task = get_suite("libero_object")[0]
+    proto = {"max_steps": 12, "num_wait_steps": 2}
+    keep = ("suite", "task_id", "init_index", "seed", "success", "steps", "failure_reason")
+    logs, recs = {"local": [], "served": []}, {}
+    with running(obs_checkpoint) as (server, url):
+        for name, inner in (("local", functools.partial(load_policy, str(obs_checkpoint))),
+                            ("served", PolicyClientFactory(url))):
+            out = evaluate(_Logged(inner, logs[name]), [task], proto, workers=0, out_parquet=tmp_path / f"{name}.parquet",
+                           inits=[0, 1])
+            assert out["protocol"]["libero_object"]["wrist"] is True
+            recs[name] = sorted(tuple(r[k] for k in keep) for r in read_records(tmp_path / f"{name}.parquet"))
+    assert recs["local"] == recs["served"] and len(recs["local"]) == 2
+    assert all(r[-1] in ("", "timeout") for r in recs["local"])                 # no input went missing
+    assert len(logs["local"]) == len(logs["served"]) > 2
+    for (i1, w1, s1, a1), (i2, w2, s2, a2) in zip(logs["local"], logs["served"]):
+        assert (i1, w1, s1) == (i2, w2, s2) and i1 != w1 and len(s1) == 8
+        np.testing.assert_array_equal(a1, a2)
 
 
 def test_lada_eval_takes_a_policy_url_and_checks_it_before_anything_runs(tmp_path, checkpoints):

@@ -380,10 +380,12 @@ def test_ui_address_opens_the_experiment_in_classic_mode_on_its_training_runs(tm
     from urllib.parse import parse_qs, urlsplit
 
     from mlflow.tracking import MlflowClient
+
+    from pipeline import tagging
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     monkeypatch.setenv("LADA_MLFLOW_EXPERIMENT", "ui-test")
     MlflowClient(uri).create_experiment("someone-else")                 # ids are not always 1
-    address = T.ui_address("http://127.0.0.1:5123", uri)
+    address = tagging.ui_address("http://127.0.0.1:5123", uri)
     exp = MlflowClient(uri).get_experiment_by_name("ui-test").experiment_id
     route, _, query = urlsplit(address).fragment.partition("?")
     assert address.startswith("http://127.0.0.1:5123/#/") and route == f"/experiments/{exp}/runs"
@@ -414,7 +416,9 @@ def test_with_tracking_off_a_stage_still_writes_its_dvc_outputs_and_touches_no_s
             ckpt.write_bytes(b"w")
             assert run.log_checkpoint(ckpt, "m") is None and run.run_id is None
     assert parent == ""
-    assert json.loads((tmp_path / "reports" / "metrics" / "x.json").read_text()) == {"heldout": {"l1": 0.5}, "n": 3}
+    written = json.loads((tmp_path / "reports" / "metrics" / "x.json").read_text())
+    assert written.pop("host")["cores"] >= 1                 # what the numbers ran on (lada.hostinfo)
+    assert written == {"heldout": {"l1": 0.5}, "n": 3}
     assert curve.read_text().splitlines() == ["step,L1,nested.a", "1,1,1", "2,0.5,2"]
     assert not list(tmp_path.rglob("mlflow.db")) and not (tmp_path / "mlartifacts").exists()
 

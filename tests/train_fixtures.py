@@ -97,9 +97,11 @@ class FinetuneItems(Dataset):
 
 
 def write_frames(directory, episodes: int = 6, steps: int = 8, size: int = 32, seed: int = 0,
-                 spec: PrimitiveSpec | None = None) -> None:
+                 spec: PrimitiveSpec | None = None, wrist: bool = False, state: bool = False) -> None:
     """A labelled frames directory (lada.data.frames.LABELLED_SCHEMA, one row group per 2
-    episodes) with its stats.json: the on-disk form the training datasets read."""
+    episodes) with its stats.json: the on-disk form the training datasets read. ``wrist``: a
+    wrist_image column (the frame mirrored, with its own noise), ``state``: an 8-D state column
+    (offset per dimension, so its statistics are not 0/1); both null otherwise."""
     import io
     import json
     from pathlib import Path
@@ -123,12 +125,15 @@ def write_frames(directory, episodes: int = 6, steps: int = 8, size: int = 32, s
         Image.fromarray(a).save(buf, format="PNG")
         return buf.getvalue()
 
+    wrists = [png(np.ascontiguousarray(im[:, ::-1] ^ rng.integers(0, 32, im.shape, dtype=np.uint8)))
+              for im in imgs] if wrist else [None] * n
+    states = list((rng.normal(0, 0.1, (n, 8)) + np.arange(8)).astype(np.float32)) if state else [None] * n
     step = np.tile(np.arange(steps), episodes)
     cols = {
         "dataset": ["fixture"] * n, "episode_id": [f"ep{i // steps:03d}" for i in range(n)],
         "step": step.astype(np.int32), "is_first": step == 0, "is_last": step == steps - 1,
         "instruction": [INSTRUCTIONS[(i // steps) % len(INSTRUCTIONS)] for i in range(n)],
-        "image": [png(im) for im in imgs], "wrist_image": [None] * n, "state": [None] * n,
+        "image": [png(im) for im in imgs], "wrist_image": wrists, "state": states,
         "action": list(act), "raw_action": list(act),
         "translation": p.translation, "rotation": p.rotation, "gripper": p.gripper,
         "description": describe(p, spec),
@@ -138,6 +143,34 @@ def write_frames(directory, episodes: int = 6, steps: int = 8, size: int = 32, s
     out.mkdir(parents=True, exist_ok=True)
     pq.write_table(table, out / "part-00000.parquet", row_group_size=2 * steps)
     (out / "stats.json").write_text(json.dumps(compute_stats(act)))
+
+
+def random_obs_checkpoint(path, inputs=("image", "wrist_image", "state"), chunk: int = 4, seed: int = 0):
+    """A LaDA fine-tuning checkpoint of a randomly initialised tiny model reading ``inputs``, with
+    its wrist head and state projection drawn at random too (not their zero start, so the answers
+    depend on every input), and action / state statistics: a policy in a second, no training.
+    Returns ``path``."""
+    from lada.model import OBS_HEAD_PREFIXES, LadaModel
+    from lada.train import FinetuneConfig
+    from lada.train import checkpoint as C
+    from lada.train.normalize import compute_stats
+
+    cfg = FinetuneConfig(objective="l1", model={"chunk": chunk, "inputs": list(inputs)})
+    torch.manual_seed(seed)
+    model = LadaModel(cfg.model, cfg.spec())
+    with torch.no_grad():
+        for name, prm in model.named_parameters():
+            if name.startswith(OBS_HEAD_PREFIXES):
+                prm.normal_(0.0, 0.05)
+    rng = np.random.default_rng(seed)
+    act, _ = _make_actions(rng, 64)
+    ck = {"kind": "finetune", "config": cfg.to_dict(), "model": model.state_dict(), "step": 0,
+          "primitive_spec": cfg.spec().to_dict(), "action_stats": compute_stats(act), "normalization": "q01_q99",
+          "objective_name": "l1"}
+    if "state" in inputs:
+        ck["state_stats"] = {"mean": [0.1 * i for i in range(8)], "std": [0.05 + 0.01 * i for i in range(8)]}
+    C.save(path, ck)
+    return Path(path)
 
 
 def tiny_l1_checkpoint(directory, chunk: int = 4):
@@ -150,3 +183,18 @@ def tiny_l1_checkpoint(directory, chunk: int = 4):
                             eval_batches=1, checkpoint_every=100, optim={"warmup_steps": 1}),
              directory, train_data=FinetuneItems(16, chunk=chunk), heldout_data=FinetuneItems(8, chunk=chunk, seed=1))
     return Path(directory) / "model.pt"
+
+
+def record_finetune_objectives(monkeypatch) -> list:
+    """Every FinetuneObjective that ``finetune`` builds from now on, in a list (the trained model
+    is ``made[0].model``): tests compare a checkpoint's rebuilt policy with the writer."""
+    from lada.train import finetuning
+    made: list = []
+
+    class Recording(finetuning.FinetuneObjective):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            made.append(self)
+
+    monkeypatch.setattr(finetuning, "FinetuneObjective", Recording)
+    return made

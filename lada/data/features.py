@@ -6,7 +6,10 @@ every training run. A cache directory holds:
 
 * ``features.parquet``: ``key`` binary(16) = blake2b of the encoded frame bytes (the frames' own
   ``image`` column, so a re-encoded or re-rendered frame gets a new key), ``feature``
-  fixed_size_list<float32>[F], one row per distinct frame, in first-seen order;
+  fixed_size_list<float32>[F], one row per distinct frame, in first-seen order. The non-null
+  ``wrist_image`` frames are cached in the same table under the same key scheme (the wrist camera
+  goes through the same frozen trunk: lada.model.LadaModel.wrist_features), so one lookup serves
+  both cameras; frames without a wrist camera add nothing;
 * ``meta.json``: what the features are a function of (``clip_model``, the towers' weight sha256s,
   ``image_size``, ``feature_dim``) and counts. :class:`FeatureCache` refuses a cache whose
   meta does not match the model it is asked to serve, naming the file and the key that differs.
@@ -50,8 +53,10 @@ def model_signature(model: Any) -> dict[str, Any]:
 
 def compute_features(frames_dir: str | Path, model: Any, out_dir: str | Path, batch_size: int = 64,
                      progress: Callable[[int], None] | None = None) -> dict[str, Any]:
-    """Trunk features of every distinct frame under ``frames_dir`` (its ``part-*.parquet``) ->
-    ``out_dir/features.parquet`` + ``meta.json``, written atomically; returns the meta.
+    """Trunk features of every distinct frame under ``frames_dir`` (its ``part-*.parquet``: the
+    ``image`` column and the non-null ``wrist_image`` frames) -> ``out_dir/features.parquet`` +
+    ``meta.json``, written atomically; returns the meta (``frames``: agentview frames read,
+    ``wrist_frames``: wrist frames read, ``distinct_frames``: rows cached).
 
     A frame that cannot be decoded raises ``ValueError`` naming the file, episode and step, before
     anything is written. ``progress(n)`` is called with the frames done after each batch."""
@@ -63,7 +68,7 @@ def compute_features(frames_dir: str | Path, model: Any, out_dir: str | Path, ba
     keys: list[bytes] = []
     seen: set[bytes] = set()
     feats: list[np.ndarray] = []
-    frames = 0
+    frames = wrist_frames = 0
     pending: list[torch.Tensor] = []
 
     def flush() -> None:
@@ -72,29 +77,38 @@ def compute_features(frames_dir: str | Path, model: Any, out_dir: str | Path, ba
             feats.append(model.trunk_image_features(x).float().numpy())
             pending.clear()
             if progress is not None:
-                progress(frames)
+                progress(frames + wrist_frames)
 
     for f in part_files(frames_dir):
-        t = pq.read_table(f, columns=["episode_id", "step", "image"])
-        images = t.column("image").to_pylist()
-        for i, data in enumerate(images):
-            frames += 1
-            k = image_key(data)
-            if k in seen:
-                continue
-            try:
-                img = decode_resize(data, model.image_size)
-            except Exception as e:   # PIL raises several types for bad bytes
-                raise ValueError(f"{f}: episode {t.column('episode_id')[i].as_py()!r} step "
-                                 f"{t.column('step')[i].as_py()}: image does not decode ({e})") from e
-            seen.add(k)
-            keys.append(k)
-            pending.append(img)
-            if len(pending) == batch_size:
-                flush()
+        names = pq.ParquetFile(f).schema_arrow.names
+        cols = [c for c in ("image", "wrist_image") if c in names]
+        t = pq.read_table(f, columns=["episode_id", "step", *cols])
+        # the agentview frames first, then the file's wrist frames: without a wrist camera the
+        # table and its batches are what they were before wrist frames were cached
+        for col in cols:
+            for i, data in enumerate(t.column(col).to_pylist()):
+                if data is None and col == "wrist_image":      # a frame without a wrist camera
+                    continue
+                if col == "image":
+                    frames += 1
+                else:
+                    wrist_frames += 1
+                k = image_key(data)
+                if k in seen:
+                    continue
+                try:
+                    img = decode_resize(data, model.image_size)
+                except Exception as e:   # PIL raises several types for bad bytes
+                    raise ValueError(f"{f}: episode {t.column('episode_id')[i].as_py()!r} step "
+                                     f"{t.column('step')[i].as_py()}: {col} does not decode ({e})") from e
+                seen.add(k)
+                keys.append(k)
+                pending.append(img)
+                if len(pending) == batch_size:
+                    flush()
     flush()
     arr = np.concatenate(feats) if feats else np.zeros((0, model.trunk_feature_dim), np.float32)
-    meta = {**model_signature(model), "frames": frames, "distinct_frames": len(keys),
+    meta = {**model_signature(model), "frames": frames, "wrist_frames": wrist_frames, "distinct_frames": len(keys),
             "seconds": round(time.perf_counter() - t0, 2), "source": str(frames_dir)}
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -109,7 +123,8 @@ def compute_features(frames_dir: str | Path, model: Any, out_dir: str | Path, ba
 
 
 class FeatureCache:
-    """Cached trunk features of one or more cache directories, looked up by frame bytes.
+    """Cached trunk features of one or more cache directories, looked up by frame bytes (an
+    agentview or a wrist frame: one table holds both).
 
     ``get(data)`` -> float32 (F,) tensor; a frame missing from every cache is a ``KeyError``
     naming the caches (the cache was built from other frames than the training reads)."""

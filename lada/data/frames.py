@@ -202,7 +202,8 @@ class _FrameStream(IterableDataset):
         rec = dict(rec)
         # cached trunk features (F,) float32 in place of the frame: the same function of the frame
         # as the live trunk (lada.data.features), so the stream's order and content are unchanged
-        rec["image"] = self.features.get(rec["image"]) if self.features is not None else self._decode(rec["image"])
+        for key in ("image", "wrist_image") if "wrist_image" in rec else ("image",):
+            rec[key] = self.features.get(rec[key]) if self.features is not None else self._decode(rec[key])
         return rec
 
     def _decode(self, data: bytes) -> torch.Tensor:
@@ -330,6 +331,12 @@ class FinetuneDataset(_FrameStream):
     (this step's action and the next K-1; past the episode's end the last action repeats and
     ``mask`` bool (K,) is False). ``task_ratio`` keeps round(r·n) of an instruction's n training
     episodes, chosen by ``seed``; ``instructions`` keeps only those instructions.
+
+    ``inputs`` (the model's ``ModelConfig.inputs``) adds the recorded columns it names:
+    ``wrist_image`` uint8 (S, S, 3) (or its cached feature (F,)) and ``state`` float32 (D,) raw
+    (standardised at collation with :meth:`state_stats`, lada.train.finetuning). A kept row whose
+    column is null, or whose state has another length than ``state_dim``, is a ValueError naming
+    the source folder, episode and step.
     """
 
     columns = ("episode_id", "step", "is_last", "image", "instruction", "action")
@@ -338,7 +345,15 @@ class FinetuneDataset(_FrameStream):
                  split: str = "train", heldout_fraction: float = 0.05,
                  task_ratio: dict[str, float] | None = None, instructions: list[str] | None = None,
                  shuffle_buffer: int = 2048, rank: int = 0, world_size: int = 1,
-                 decode_cache_mb: float = 0.0, features: Any = None) -> None:
+                 decode_cache_mb: float = 0.0, features: Any = None,
+                 inputs: tuple[str, ...] = ("image",), state_dim: int = 8) -> None:
+        extra = tuple(c for c in ("wrist_image", "state") if c in inputs)
+        unknown = set(inputs) - {"image", *extra}
+        if unknown or "image" not in inputs:
+            raise ValueError(f"inputs must be 'image' and any of wrist_image, state; got {list(inputs)}")
+        self.inputs, self.state_dim = ("image", *extra), int(state_dim)
+        if extra:                                   # read with the row groups (checked for by _FrameStream)
+            self.columns = type(self).columns + extra
         super().__init__(sources, image_size, seed, split, heldout_fraction, shuffle_buffer,
                          rank, world_size, decode_cache_mb, features)
         if chunk < 1:
@@ -397,12 +412,77 @@ class FinetuneDataset(_FrameStream):
         images = table.column("image").to_numpy(zero_copy_only=False)
         instr = table.column("instruction").to_numpy(zero_copy_only=False)
         prev = prev_gripper(action, table.column("step").to_numpy())
-        return [{"image": images[k], "instruction": instr[k],
+        rows = [{"image": images[k], "instruction": instr[k],
                  "actions": torch.from_numpy(chunks[k].copy()), "mask": torch.from_numpy(mask[k].copy()),
                  "prev_gripper": torch.tensor(prev[k])}
                 for k in idx]
+        if "wrist_image" in self.inputs:
+            self._require(name, table, idx, "wrist_image")
+            wrist = table.column("wrist_image").to_numpy(zero_copy_only=False)[idx]
+            for r, w in zip(rows, wrist):
+                r["wrist_image"] = w
+        if "state" in self.inputs:
+            state = self._states(name, table, idx)                          # (len(idx), D)
+            for r, st in zip(rows, state):
+                r["state"] = torch.from_numpy(st.copy())
+        return rows
+
+    def _require(self, name: str, table: pa.Table, idx: np.ndarray, column: str) -> None:
+        """ValueError naming the first of rows ``idx`` whose ``column`` is null."""
+        null = table.column(column).is_null().to_numpy(zero_copy_only=False)[idx]
+        if null.any():
+            k = idx[int(np.argmax(null))]
+            raise ValueError(f"{self.sources[name]}: episode {table.column('episode_id')[k].as_py()!r} step "
+                             f"{table.column('step')[k].as_py()}: no {column} (null), and the model reads it "
+                             f"(model.inputs {list(self.inputs)}): record the frames with it "
+                             f"(`lada demos --wrist` for wrist_image) or leave it out of model.inputs")
+
+    def _states(self, name: str, table: pa.Table, idx: np.ndarray) -> np.ndarray:
+        """Rows ``idx`` of the ``state`` column -> (len(idx), state_dim) float32; null or
+        wrong-length rows raise, naming the episode and step."""
+        self._require(name, table, idx, "state")
+        col = table.column("state").combine_chunks()
+        offsets = np.asarray(col.offsets)                                   # (n + 1,) into col.values
+        length = (offsets[1:] - offsets[:-1])[idx]
+        if (length != self.state_dim).any():
+            k = idx[int(np.argmax(length != self.state_dim))]
+            raise ValueError(f"{self.sources[name]}: episode {table.column('episode_id')[k].as_py()!r} step "
+                             f"{table.column('step')[k].as_py()}: state has {int(offsets[k + 1] - offsets[k])} "
+                             f"entries, the model reads {self.state_dim} (model.state_dim)")
+        values = np.asarray(col.values, dtype=np.float32)
+        return values[offsets[idx][:, None] + np.arange(self.state_dim)[None, :]]
+
+    def state_stats(self) -> dict[str, list[float]]:
+        """{"mean", "std"} (D floats each) of the state over every row of this split (all ranks'
+        rows, so every rank standardises alike), after ``task_ratio`` and ``instructions``."""
+        if "state" not in self.inputs:
+            raise ValueError("state_stats: this dataset does not read the state (inputs without 'state')")
+        parts = []
+        for name, units in sorted(self.units.items()):
+            for _, file, rg, _n in units:
+                table = pq.ParquetFile(file).read_row_group(rg, columns=["episode_id", "step", "instruction", "state"])
+                keep = heldout_mask(table.column("episode_id").to_numpy(zero_copy_only=False), self.heldout_fraction)
+                if self.split == "train":
+                    keep = ~keep
+                idx = np.flatnonzero(keep & self._filter(name, table))
+                if len(idx):
+                    parts.append(self._states(name, table, idx))
+        if not parts:
+            raise ValueError(f"state_stats: the {self.split} split of {sorted(self.sources)} has no rows")
+        return compute_state_stats(np.concatenate(parts))
 
     def _stream(self, rng: np.random.Generator, gid: int, total: int) -> Iterator[dict]:
         units = [u for n in sorted(self.sources) for u in self._my_units(n, gid, total)]
         for j in rng.permutation(len(units)):
             yield from self._rows(*units[j])
+
+
+def compute_state_stats(states: np.ndarray) -> dict[str, list[float]]:
+    """(N, D) robot states of the training split -> {"mean", "std": D floats each}: what a
+    checkpoint stores as ``state_stats`` and :class:`StateNormalizer` applies."""
+    s = np.asarray(states, dtype=np.float64)
+    if s.ndim != 2 or len(s) == 0:
+        raise ValueError(f"state statistics need (N, D) states with N > 0, got shape {s.shape}")
+    if not np.isfinite(s).all():
+        raise ValueError("state statistics: the training states hold non-finite values")
+    return {"mean": s.mean(0).tolist(), "std": s.std(0).tolist()}

@@ -1,7 +1,8 @@
 """One served checkpoint: the policy of ``lada.policy`` run on a batch of requests at once.
 
-``ServedPolicy.infer_batch(images, prompts, sessions)`` computes what ``policy.predict`` computes
-for each request, in one forward pass per image shape. A session is one connection's state:
+``ServedPolicy.infer_batch(images, prompts, sessions, extras)`` computes what ``policy.predict``
+computes for each request, in one forward pass per image shape (and wrist-frame shape, for a
+policy that reads the wrist camera). A session is one connection's state:
 CLIP-RT* records its last gripper command (``ClipRtPolicy.gripper``; its decoding never reads it),
 so every connection keeps its own, starting open as ``ClipRtPolicy.reset`` does.
 """
@@ -15,6 +16,10 @@ import numpy as np
 import torch
 
 from lada.hashing import file_sha256 as sha256_file
+
+
+# a request's extra inputs -> the LadaPolicy.predict_batch keywords that take them stacked
+_BATCH_KEYWORDS = {"wrist_image": "wrist_images", "state": "states"}
 
 
 class Session:
@@ -38,21 +43,30 @@ class ServedPolicy:
         self.is_clip_rt = isinstance(policy, ClipRtPolicy)
         self.chunk = int(policy.repeat if self.is_clip_rt else policy.chunk)
         self.image_size = int(policy.model.image_size)
+        from lada.sim.episode import policy_inputs
+        self.inputs: tuple[str, ...] = policy_inputs(policy)       # what a request must carry
+        self.state_dim = int(policy.model.cfg.state_dim)
 
     @torch.no_grad()
-    def infer_batch(self, images: list[np.ndarray], prompts: list[str], sessions: list[Session]) -> list[np.ndarray]:
-        """B requests -> B (K, 7) float32 chunks, each equal to ``policy.predict`` on its own."""
+    def infer_batch(self, images: list[np.ndarray], prompts: list[str], sessions: list[Session],
+                    extras: list[dict[str, np.ndarray]] | None = None) -> list[np.ndarray]:
+        """B requests -> B (K, 7) float32 chunks, each equal to ``policy.predict`` on its own.
+        ``extras``: each request's other inputs (``wrist_image`` (H, W, 3) uint8, ``state`` (D,)),
+        for a policy that reads them (``inputs``)."""
+        extras = extras if extras is not None else [{} for _ in images]
         out: list[np.ndarray | None] = [None] * len(images)
-        groups: dict[tuple[int, ...], list[int]] = {}
+        groups: dict[tuple, list[int]] = {}
         for i, im in enumerate(images):
-            groups.setdefault(tuple(im.shape), []).append(i)
+            shapes = tuple((n, np.shape(v)) for n, v in sorted(extras[i].items()))
+            groups.setdefault((tuple(im.shape), shapes), []).append(i)
         for idx in groups.values():
             batch = np.stack([images[i] for i in idx])
             texts = [prompts[i] for i in idx]
             if self.is_clip_rt:
                 chunks = self._clip_rt(batch, texts, [sessions[i] for i in idx])
             else:
-                chunks = self._lada(batch, texts)
+                stacked = {_BATCH_KEYWORDS[n]: np.stack([extras[i][n] for i in idx]) for n in extras[idx[0]]}
+                chunks = self._lada(batch, texts, stacked)
             for j, i in enumerate(idx):
                 out[i] = np.ascontiguousarray(chunks[j], dtype=np.float32)
         return out  # type: ignore[return-value]
@@ -63,11 +77,12 @@ class ServedPolicy:
         x = center_crop(torch.from_numpy(np.ascontiguousarray(batch)).to(p.device), p.crop_scale)
         return p.model.preprocess(x)
 
-    def _lada(self, batch: np.ndarray, texts: list[str]) -> np.ndarray:
+    def _lada(self, batch: np.ndarray, texts: list[str], extras: dict[str, np.ndarray] | None = None) -> np.ndarray:
+        """``extras``: the ``predict_batch`` keywords of the other inputs (``wrist_images``, ``states``)."""
         from lada.policy import _to_space
         p = self.policy
         if hasattr(p, "predict_batch"):                 # the policy's own batched path, where it has one
-            return np.asarray(p.predict_batch(batch, texts), dtype=np.float32)
+            return np.asarray(p.predict_batch(batch, texts, **(extras or {})), dtype=np.float32)
         m = p.model
         y = m.predict_actions(m.adapter(m.fuse(m.encode_image(self._pixels(batch)), m.embed_texts(list(texts))))).float().cpu().numpy()
         return _to_space(p.normalizer.unnormalize(y), p.action_space)

@@ -13,7 +13,7 @@ import numpy as np
 from websockets.sync.client import connect
 
 from lada.serve import codec
-from lada.serve.codec import IMAGE_KEY, PROMPT_KEY
+from lada.serve.codec import IMAGE_KEY, PROMPT_KEY, STATE_KEY, WRIST_IMAGE_KEY
 
 
 class PolicyServerError(RuntimeError):
@@ -56,6 +56,8 @@ class PolicyClient:
         self._ws = connect(url, compression=None, max_size=None, open_timeout=open_timeout_s, proxy=None)
         self.metadata: dict[str, Any] = codec.unpackb(self._ws.recv(timeout=timeout_s))
         self.chunk = int(self.metadata.get("chunk", 0)) or None
+        # what the served policy reads: the evaluator passes the wrist frame and state by it
+        self.inputs: tuple[str, ...] = tuple(self.metadata.get("inputs") or ("image",))
         self.last_timing: dict[str, float] = {}
 
     def _call(self, msg: dict[str, Any]) -> dict[str, Any]:
@@ -68,12 +70,24 @@ class PolicyClient:
             raise PolicyServerError(str(reply["error"]))
         return reply
 
-    def predict(self, image: np.ndarray, instruction: str) -> np.ndarray:
-        """(H, W, 3) uint8 RGB, str -> (K, 7) float32 actions in the server's ``action_space`` units."""
-        img = np.asarray(image)
-        if img.dtype != np.uint8 or img.ndim != 3 or img.shape[-1] != 3:
-            raise ValueError(f"image must be uint8 (H, W, 3), got {img.dtype} {img.shape}")
-        reply = self._call({IMAGE_KEY: np.ascontiguousarray(img), PROMPT_KEY: str(instruction)})
+    def predict(self, image: np.ndarray, instruction: str, wrist_image: np.ndarray | None = None,
+                state: np.ndarray | None = None) -> np.ndarray:
+        """(H, W, 3) uint8 RGB, str -> (K, 7) float32 actions in the server's ``action_space`` units.
+        ``wrist_image`` (H, W, 3) uint8 and ``state`` (D,) float are sent when given (openpi's
+        ``observation/wrist_image``, ``observation/state``); the server needs them where its
+        policy reads them (``inputs``)."""
+        msg: dict[str, Any] = {}
+        for key, arr in ((IMAGE_KEY, image), (WRIST_IMAGE_KEY, wrist_image)):
+            if arr is None and key == WRIST_IMAGE_KEY:
+                continue
+            img = np.asarray(arr)
+            if img.dtype != np.uint8 or img.ndim != 3 or img.shape[-1] != 3:
+                raise ValueError(f"{'image' if key == IMAGE_KEY else 'wrist_image'} must be uint8 (H, W, 3), "
+                                 f"got {img.dtype} {img.shape}")
+            msg[key] = np.ascontiguousarray(img)
+        if state is not None:
+            msg[STATE_KEY] = np.ascontiguousarray(np.asarray(state, dtype=np.float32))
+        reply = self._call({**msg, PROMPT_KEY: str(instruction)})
         self.last_timing = dict(reply.get("server_timing") or {})
         return np.array(reply["actions"], dtype=np.float32)
 
@@ -103,6 +117,11 @@ class PolicyClientFactory:
 
     def __call__(self) -> PolicyClient:
         return PolicyClient(self.url, self.timeout_s)
+
+    def inputs(self) -> tuple[str, ...]:
+        """What the served policy reads (the server's metadata): the evaluator renders the wrist
+        camera for a policy that reads it (lada.sim.episode.factory_inputs)."""
+        return tuple(server_metadata(self.url, self.timeout_s).get("inputs") or ("image",))
 
     def identity(self) -> str:
         """The evaluator's resume key (``lada.sim.rollout.policy_identity``): the served checkpoint's

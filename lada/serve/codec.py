@@ -17,6 +17,9 @@ import numpy as np
 
 
 IMAGE_KEY, PROMPT_KEY = "observation/image", "prompt"     # the request's keys (openpi's names)
+# the other observations of openpi's LIBERO example, read where the policy's model reads them
+WRIST_IMAGE_KEY, STATE_KEY = "observation/wrist_image", "observation/state"
+INPUT_KEYS = {"image": IMAGE_KEY, "wrist_image": WRIST_IMAGE_KEY, "state": STATE_KEY}   # policy input -> key
 
 
 class CodecError(ValueError):

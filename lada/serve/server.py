@@ -2,7 +2,10 @@
 
 ``ws://HOST:PORT/``: on connect the server sends one msgpack map of metadata (:func:`policy_metadata`);
 then each binary message ``{"observation/image": (H, W, 3) uint8, "prompt": str}`` is answered with
-``{"actions": (K, 7) float32, "server_timing": {"infer_ms", "queue_ms", "batch_size"}}``. A malformed
+``{"actions": (K, 7) float32, "server_timing": {"infer_ms", "queue_ms", "batch_size"}}``. A policy
+whose model reads more (metadata ``inputs``) also needs openpi's LIBERO-example keys
+``"observation/wrist_image"`` (H, W, 3) uint8 and/or ``"observation/state"`` (8,) float; keys the
+policy does not read are ignored, so one openpi client talks to either kind. A malformed
 request gets ``{"error": "<one line>"}`` and the connection stays open. ``{"reset": true}`` clears the
 connection's policy state (CLIP-RT*'s record of its last gripper command) and is answered ``{"reset": true}``. ``GET /healthz``
 answers 200 once the policy is loaded (503 before; WebSocket upgrades are refused with 503 too).
@@ -37,6 +40,10 @@ log = logging.getLogger("lada.serve")
 
 PROTOCOL = "openpi-websocket/msgpack-numpy"
 IMAGE_KEY, PROMPT_KEY = codec.IMAGE_KEY, codec.PROMPT_KEY
+WRIST_IMAGE_KEY, STATE_KEY = codec.WRIST_IMAGE_KEY, codec.STATE_KEY
+STATE_LAYOUT = ("eef position (3, m), eef orientation axis-angle (3, rad), gripper finger joint positions (2): "
+                "robosuite's robot0_eef_pos, quat2axisangle(robot0_eef_quat), robot0_gripper_qpos, as openpi's "
+                "LIBERO example sends it")
 MAX_IMAGE_SIDE = 4096
 MAX_PROMPT_CHARS = 4096
 
@@ -116,34 +123,72 @@ def policy_metadata(checkpoint: str | Path, served: ServedPolicy, variant: str |
         "image_size": served.image_size,
         "crop_scale": float(served.policy.crop_scale),
         "eval_protocol": _benchmark_protocol(benchmark),
-        "observation_keys": {IMAGE_KEY: "(H, W, 3) uint8 RGB, any H, W (resized to image_size)",
-                             PROMPT_KEY: "str, the task instruction"},
+        "inputs": list(served.inputs),
+        "observation_keys": _observation_keys(served),
         "reply_keys": ["actions", "server_timing"],
         "max_message_bytes": max_message_bytes,
     }
 
 
-def parse_request(msg: Any) -> tuple[np.ndarray, str] | None:
-    """A decoded message -> (image, prompt), or None for a reset; RequestError if malformed."""
+def _observation_keys(served: ServedPolicy) -> dict[str, str]:
+    """The request keys the served policy reads, each with what it must hold."""
+    keys = {IMAGE_KEY: "(H, W, 3) uint8 RGB, any H, W (resized to image_size)"}
+    if "wrist_image" in served.inputs:
+        keys[WRIST_IMAGE_KEY] = "(H, W, 3) uint8 RGB of the wrist camera (robot0_eye_in_hand), any H, W"
+    if "state" in served.inputs:
+        keys[STATE_KEY] = f"({served.state_dim},) float robot state: {STATE_LAYOUT}"
+    keys[PROMPT_KEY] = "str, the task instruction"
+    return keys
+
+
+def _check_image(img: Any, key: str) -> np.ndarray:
+    if not isinstance(img, np.ndarray):
+        raise RequestError(f"{key!r} must be a msgpack-numpy array, got {type(img).__name__}")
+    if img.dtype != np.uint8:
+        raise RequestError(f"{key!r} must be uint8, got {img.dtype}")
+    if img.ndim != 3 or img.shape[-1] != 3 or not (0 < img.shape[0] <= MAX_IMAGE_SIDE and 0 < img.shape[1] <= MAX_IMAGE_SIDE):
+        raise RequestError(f"{key!r} must have shape (H, W, 3) with 0 < H, W <= {MAX_IMAGE_SIDE}, got {list(img.shape)}")
+    return img
+
+
+def _check_state(state: Any, dim: int) -> np.ndarray:
+    if not isinstance(state, np.ndarray):
+        raise RequestError(f"{STATE_KEY!r} must be a msgpack-numpy array, got {type(state).__name__}")
+    if state.dtype.kind not in "fiu":
+        raise RequestError(f"{STATE_KEY!r} must hold numbers, got dtype {state.dtype}")
+    if state.shape != (dim,):
+        raise RequestError(f"{STATE_KEY!r} must have shape ({dim},), got {list(state.shape)}")
+    out = state.astype(np.float32)
+    if not np.isfinite(out).all():
+        raise RequestError(f"{STATE_KEY!r} must be finite")
+    return out
+
+
+def parse_request(msg: Any, inputs: tuple[str, ...] = ("image",), state_dim: int = 8
+                  ) -> tuple[np.ndarray, str, dict[str, np.ndarray]] | None:
+    """A decoded message -> (image, prompt, extras), or None for a reset; RequestError if malformed.
+    ``inputs``: what the policy reads (``ServedPolicy.inputs``); ``extras`` holds the wrist frame
+    (``wrist_image``) and the state (``state``, float32 (state_dim,)) where it reads them. Other
+    keys are ignored."""
     if not isinstance(msg, dict):
         raise RequestError(f"request must be a msgpack map, got {type(msg).__name__}")
     if msg.get("reset") is True and IMAGE_KEY not in msg:
         return None
-    missing = [k for k in (IMAGE_KEY, PROMPT_KEY) if k not in msg]
+    need = [codec.INPUT_KEYS[n] for n in ("image", "wrist_image", "state") if n in inputs] + [PROMPT_KEY]
+    missing = [k for k in need if k not in msg]
     if missing:
-        raise RequestError(f"missing key(s) {missing}; expected {IMAGE_KEY!r} and {PROMPT_KEY!r}")
-    img, prompt = msg[IMAGE_KEY], msg[PROMPT_KEY]
-    if not isinstance(img, np.ndarray):
-        raise RequestError(f"{IMAGE_KEY!r} must be a msgpack-numpy array, got {type(img).__name__}")
-    if img.dtype != np.uint8:
-        raise RequestError(f"{IMAGE_KEY!r} must be uint8, got {img.dtype}")
-    if img.ndim != 3 or img.shape[-1] != 3 or not (0 < img.shape[0] <= MAX_IMAGE_SIDE and 0 < img.shape[1] <= MAX_IMAGE_SIDE):
-        raise RequestError(f"{IMAGE_KEY!r} must have shape (H, W, 3) with 0 < H, W <= {MAX_IMAGE_SIDE}, got {list(img.shape)}")
+        raise RequestError(f"missing key(s) {missing}; expected {', '.join(repr(k) for k in need)}")
+    img, prompt = _check_image(msg[IMAGE_KEY], IMAGE_KEY), msg[PROMPT_KEY]
     if not isinstance(prompt, str):
         raise RequestError(f"{PROMPT_KEY!r} must be a string, got {type(prompt).__name__}")
     if len(prompt) > MAX_PROMPT_CHARS:
         raise RequestError(f"{PROMPT_KEY!r} longer than {MAX_PROMPT_CHARS} characters")
-    return img, prompt
+    extras: dict[str, np.ndarray] = {}
+    if "wrist_image" in inputs:
+        extras["wrist_image"] = _check_image(msg[WRIST_IMAGE_KEY], WRIST_IMAGE_KEY)
+    if "state" in inputs:
+        extras["state"] = _check_state(msg[STATE_KEY], state_dim)
+    return img, prompt, extras
 
 
 @dataclass
@@ -153,6 +198,7 @@ class _Pending:
     session: Session
     future: asyncio.Future
     t_enqueued: float = field(default_factory=time.perf_counter)
+    extras: dict[str, np.ndarray] = field(default_factory=dict)     # wrist frame, state (parse_request)
 
 
 class PolicyServer:
@@ -200,14 +246,15 @@ class PolicyServer:
                         raise RequestError("text frame: send binary msgpack")
                     if len(msg) > self.max_message_bytes:
                         raise RequestError(f"message of {len(msg)} bytes exceeds max_message_bytes {self.max_message_bytes}")
-                    req = parse_request(codec.unpackb(msg))
+                    assert self.served is not None
+                    req = parse_request(codec.unpackb(msg), self.served.inputs, self.served.state_dim)
                     if req is None:
                         session.reset()
                         await ws.send(codec.packb({"reset": True}))
                         continue
                     fut = asyncio.get_running_loop().create_future()
                     assert self._queue is not None
-                    await self._queue.put(_Pending(req[0], req[1], session, fut, t0))
+                    await self._queue.put(_Pending(req[0], req[1], session, fut, t0, req[2]))
                     actions, timing = await fut
                     reply = {"actions": actions, "server_timing": {**timing, "total_ms": (time.perf_counter() - t0) * 1e3}}
                 except (codec.CodecError, RequestError) as e:
@@ -257,7 +304,8 @@ class PolicyServer:
 
     def _infer(self, batch: list[_Pending]) -> list[np.ndarray]:
         assert self.served is not None
-        return self.served.infer_batch([p.image for p in batch], [p.prompt for p in batch], [p.session for p in batch])
+        return self.served.infer_batch([p.image for p in batch], [p.prompt for p in batch], [p.session for p in batch],
+                                       [p.extras for p in batch])
 
     async def run(self, ready: Callable[["PolicyServer"], None] | None = None,
                   stop: asyncio.Future | None = None) -> None:

@@ -71,7 +71,9 @@ class SimEnv(Protocol):
 
 @runtime_checkable
 class Policy(Protocol):
-    """What the evaluator calls: one query returns a chunk of K actions in env units."""
+    """What the evaluator calls: one query returns a chunk of K actions in env units. A policy whose
+    ``inputs`` attribute names more than ``"image"`` is also passed ``wrist_image=`` / ``state=``
+    (lada.sim.episode); one without it keeps this two-argument call."""
 
     def predict(self, image: np.ndarray, instruction: str) -> np.ndarray: ...   # (H,W,3) uint8 -> (K, 7)
 

@@ -1,5 +1,11 @@
 """One evaluation episode: the policy-query loop, its record, and what identifies an episode's
-configuration (policy identity + task + protocol) for the resumable evaluator (lada.sim.rollout)."""
+configuration (policy identity + task + protocol) for the resumable evaluator (lada.sim.rollout).
+
+A policy reads the agentview frame and the instruction, ``predict(image, instruction)``, unless its
+``inputs`` attribute names more (lada.policy: ``("image", "wrist_image", "state")`` for a model
+trained with them): then each query also passes ``wrist_image=`` (the wrist camera's frame, rendered
+when the protocol's ``wrist`` is on) and ``state=`` (``env.robot_state()``, the units the
+demonstrations recorded, lada.sim.demos)."""
 
 from __future__ import annotations
 
@@ -18,6 +24,7 @@ import numpy as np
 
 from lada.hashing import file_sha256
 from lada.sim.base import EvalProtocol, Policy, TaskSpec
+from lada.sim.render import RenderConfig
 
 
 def _qualname(obj: Any) -> str:
@@ -41,6 +48,29 @@ def policy_identity(factory: Callable[[], Any]) -> str:
             parts.append(f"{k}={v!r}" if k else repr(v))
         return "|".join(parts)
     return _qualname(type(factory))
+
+
+def policy_inputs(policy: Any) -> tuple[str, ...]:
+    """What a policy reads: its ``inputs`` (a tuple, or a method returning one), else ``("image",)``."""
+    got = getattr(policy, "inputs", None)
+    if got is None:
+        return ("image",)
+    return tuple(got() if callable(got) else got)
+
+
+def factory_inputs(factory: Callable[[], Any]) -> tuple[str, ...]:
+    """What the policy a factory builds reads, asked in the evaluator's process before any worker
+    builds it: :func:`policy_inputs` of the factory (``lada.policy.PolicyFactory.inputs()``, a
+    ConstantPolicy that is its own factory), or for a ``functools.partial`` its function's
+    ``inputs_of(*args, **kwargs)`` (``partial(load_policy, "model.pt")``: the checkpoint's);
+    ``("image",)`` when it says nothing or cannot tell (a factory that fails then fails in the
+    worker, as it did, and is recorded there)."""
+    try:
+        if isinstance(factory, functools.partial) and hasattr(factory.func, "inputs_of"):
+            return tuple(factory.func.inputs_of(*factory.args, **factory.keywords))
+        return policy_inputs(factory)
+    except Exception:
+        return ("image",)
 
 
 def episode_config(policy_id: str, task: TaskSpec, proto: EvalProtocol) -> str:
@@ -110,14 +140,24 @@ def make_record(task: TaskSpec, init_index: int, proto: EvalProtocol, success: b
             "failure_reason": "" if success else reason, "config": config}
 
 
+WRIST_CAMERA = RenderConfig.wrist_camera          # the camera ``EvalProtocol.wrist`` adds to a render
+
+
 def episode(env: Any, policy: Any, task: TaskSpec, init_index: int, proto: EvalProtocol,
-            frames: list[np.ndarray] | None = None) -> Generator[np.ndarray, Any, dict[str, Any]]:
-    """One episode as a generator: yields each query's image, is sent the policy's answer (a (K, 7)
-    chunk, or the exception the query raised), returns the record (``StopIteration.value``).
+            frames: list[np.ndarray] | None = None
+            ) -> Generator[tuple[np.ndarray, dict[str, np.ndarray]], Any, dict[str, Any]]:
+    """One episode as a generator: yields each query's ``(image, extras)``, is sent the policy's
+    answer (a (K, 7) chunk, or the exception the query raised), returns the record
+    (``StopIteration.value``). ``extras``: the other inputs the policy reads, as ``predict``
+    keywords (``wrist_image`` (H, W, 3) uint8, ``state`` (8,) float32); {} for a policy that
+    reads the agentview frame only.
 
     Resets the policy (``policy.reset()``, where it has one) and seeds the RNGs at the start. Policy
-    exceptions become the record's ``failure_reason``; env exceptions propagate."""
+    exceptions become the record's ``failure_reason``; env exceptions propagate. A policy reading
+    an input the episode cannot give (no wrist camera in the protocol, an env without
+    ``robot_state``) fails its episode with a policy error saying so."""
     seed_everything(proto.seed)
+    inputs = policy_inputs(policy)
     t0 = time.perf_counter()
     steps, success, reason = 0, False, ""
     reset = getattr(policy, "reset", None)
@@ -131,10 +171,25 @@ def episode(env: Any, policy: Any, task: TaskSpec, init_index: int, proto: EvalP
     for _ in range(proto.num_wait_steps):
         env.step(wait)
     while not reason and steps < proto.max_steps and not success:
-        image = env.render()[proto.camera]
+        extras: dict[str, np.ndarray] = {}
+        if "state" in inputs:
+            if not hasattr(env, "robot_state"):
+                reason = f"policy error: ValueError: the policy reads state and {type(env).__name__} has no robot_state()"
+                break
+            # read before render(), which runs mj_forward: the demonstrations recorded it at the
+            # same point of a step, right after env.step (lada.sim.demos.run_expert)
+            extras["state"] = np.asarray(env.robot_state(), dtype=np.float32)
+        views = env.render()
+        image = views[proto.camera]
+        if "wrist_image" in inputs:
+            if WRIST_CAMERA not in views:
+                reason = ("policy error: ValueError: the policy reads wrist_image and the protocol renders no "
+                          "wrist camera (EvalProtocol.wrist is false)")
+                break
+            extras["wrist_image"] = views[WRIST_CAMERA]
         if frames is not None:
             frames.append(image)
-        out = yield image
+        out = yield image, extras
         try:
             if isinstance(out, BaseException):
                 raise out
@@ -152,9 +207,11 @@ def episode(env: Any, policy: Any, task: TaskSpec, init_index: int, proto: EvalP
     return make_record(task, init_index, proto, success, steps, time.perf_counter() - t0, reason)
 
 
-def query_policy(policy: Any, image: np.ndarray, instruction: str) -> Any:
+def query_policy(policy: Any, image: np.ndarray, instruction: str, extras: dict[str, Any] | None = None) -> Any:
+    """``policy.predict(image, instruction, **extras)`` (the plain two-argument call when there are
+    no extras), or the exception it raised."""
     try:
-        return policy.predict(image, instruction)
+        return policy.predict(image, instruction, **extras) if extras else policy.predict(image, instruction)
     except Exception as e:
         return e
 
@@ -169,8 +226,8 @@ def run_episode(env: Any, policy: Policy, task: TaskSpec, init_index: int, proto
     """
     gen = episode(env, policy, task, init_index, proto, frames)
     try:
-        image = next(gen)
+        image, extras = next(gen)
         while True:
-            image = gen.send(query_policy(policy, image, task.instruction))
+            image, extras = gen.send(query_policy(policy, image, task.instruction, extras))
     except StopIteration as stop:
         return stop.value

@@ -107,11 +107,14 @@ class _Slot:
         self.index, self.job, self.policy = index, job, policy
         self.gen: Generator[np.ndarray, Any, dict[str, Any]] | None = None
         self.image: np.ndarray | None = None
+        self.extras: dict[str, np.ndarray] = {}     # the query's other inputs (lada.sim.episode.episode)
         self.frames: list[np.ndarray] | None = None
         self.attempt = 0
 
 
 _NO_JOB_NOW = object()
+# a query's extra inputs (predict keywords) -> the predict_batch keywords that take them stacked
+_BATCH_KEYWORDS = {"wrist_image": "wrist_images", "state": "states"}
 
 
 class Runner:
@@ -173,9 +176,9 @@ class Runner:
                 if slot.gen is None:
                     slot.frames = [] if want_video else None
                     slot.gen = episode(cache.get(task, proto), slot.policy, task, init_index, proto, slot.frames)
-                    slot.image = next(slot.gen)
+                    slot.image, slot.extras = next(slot.gen)
                 else:
-                    slot.image = slot.gen.send(answer)
+                    slot.image, slot.extras = slot.gen.send(answer)
                 return False
             except StopIteration as stop:
                 self._finish(slot.job, stop.value, slot.frames)
@@ -194,8 +197,10 @@ class Runner:
 
         Rows are grouped by policy and image shape: a shared instance's rows by its id, the rows of
         a forked policy's siblings (one instance per slot, ``predict_siblings``) by the ``family``
-        object they share. A group of more than one row is asked in one call, ``predict_batch(images
-        (B, H, W, 3), instructions)`` or ``predict_siblings(policies, images, instructions)``, each
+        object they share, and by the shapes of the extra inputs (wrist frame, state) the policy
+        reads. A group of more than one row is asked in one call, ``predict_batch(images
+        (B, H, W, 3), instructions)`` (with ``wrist_images=`` (B, H, W, 3) and ``states=`` (B, D)
+        where the rows carry them) or ``predict_siblings(policies, images, instructions)``, each
         -> (B, K, 7); if that call raises or returns another shape, each row is asked on its own, so
         a bad row fails only its episode."""
         answers: list[Any] = [None] * len(live)
@@ -203,16 +208,18 @@ class Runner:
         for k, slot in enumerate(live):
             family = getattr(slot.policy, "family", None) if hasattr(slot.policy, "predict_siblings") else None
             key = ("siblings", id(family)) if family is not None else ("policy", id(slot.policy))
-            groups.setdefault(key + (slot.image.shape,), []).append(k)
+            extra = tuple((n, np.shape(v)) for n, v in sorted(slot.extras.items()))
+            groups.setdefault(key + (slot.image.shape, extra), []).append(k)
         for rows in groups.values():
             policy = live[rows[0]].policy
             instructions = [live[k].job[1].instruction for k in rows]
             batch = None
             if len(rows) > 1 and (hasattr(policy, "predict_batch") or hasattr(policy, "predict_siblings")):
                 images = np.stack([live[k].image for k in rows])
+                extras = {_BATCH_KEYWORDS[n]: np.stack([live[k].extras[n] for k in rows]) for n in live[rows[0]].extras}
                 try:
                     if hasattr(policy, "predict_batch"):
-                        batch = np.asarray(policy.predict_batch(images, instructions))
+                        batch = np.asarray(policy.predict_batch(images, instructions, **extras))
                     else:
                         batch = np.asarray(policy.predict_siblings([live[k].policy for k in rows], images,
                                                                    instructions))
@@ -222,7 +229,7 @@ class Runner:
                     batch = None         # ask each row on its own: a bad row fails only its episode
             for j, k in enumerate(rows):
                 answers[k] = batch[j] if batch is not None else query_policy(live[k].policy, live[k].image,
-                                                                             instructions[j])
+                                                                             instructions[j], live[k].extras)
         return answers
 
     def _finish(self, job: tuple, rec: dict[str, Any], frames: list[np.ndarray] | None) -> None:

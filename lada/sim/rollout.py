@@ -10,12 +10,13 @@ records are merged (de-duplicated on the episode key) into ``out_parquet``, agai
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
 
 from lada.sim.base import EvalProtocol, Policy, TaskSpec
-from lada.sim.episode import ConstantPolicy, episode, episode_config, policy_identity, protocol_for, run_episode
+from lada.sim.episode import (ConstantPolicy, episode, episode_config, factory_inputs, policy_identity, protocol_for,
+                              run_episode)
 from lada.sim.pool import LOCAL_CACHE, Runner, local_caches, run_pool
 from lada.sim.records import KEY, RECORD_COLUMNS, episode_key, read_records, summarize, write_records
 from lada.stats import wilson_interval
@@ -35,7 +36,9 @@ class EvalRequest:
     ``policy_factory``: picklable zero-argument callable building the policy in a worker.
     ``inits``: init indices per task (default all). Records go to ``out_parquet`` (resumable).
     ``policy_id``: the policy's identity in the resume key (default :func:`policy_identity` of the
-    factory: a checkpoint file's sha256)."""
+    factory: a checkpoint file's sha256). ``inputs``: the observation inputs the policy reads
+    (default :func:`lada.sim.episode.factory_inputs` of the factory); with ``wrist_image`` its
+    episodes' protocol renders the wrist camera (``EvalProtocol.wrist``)."""
 
     name: str
     policy_factory: Callable[[], Policy]
@@ -44,6 +47,7 @@ class EvalRequest:
     inits: list[int] | None = None
     video_dir: str | Path | None = None
     policy_id: str | None = None
+    inputs: tuple[str, ...] | None = None
 
 
 def evaluate(policy_factory: Callable[[], Policy], tasks: list[TaskSpec],
@@ -141,12 +145,18 @@ def _plan(req: EvalRequest, protocol: EvalProtocol | dict | None) -> list[tuple[
 
 
 def _episodes(req: EvalRequest, protocol: EvalProtocol | dict | None) -> list[tuple[TaskSpec, EvalProtocol, list[int]]]:
-    """(task, its protocol, its init indices) for each task of a request; bad indices raise."""
+    """(task, its protocol, its init indices) for each task of a request; bad indices raise. A
+    policy reading the wrist camera's frame gets it rendered (``wrist`` on in its protocol, which
+    its episodes' config hash then records); every other policy keeps the protocol as given."""
+    inputs = req.inputs if req.inputs is not None else factory_inputs(req.policy_factory)
     out = []
     for task in req.tasks:
         idx = list(range(task.num_inits)) if req.inits is None else list(req.inits)
         bad = [i for i in idx if not 0 <= i < task.num_inits]
         if bad:
             raise IndexError(f"{task.suite} task {task.task_id}: init indices {bad} outside [0, {task.num_inits})")
-        out.append((task, protocol_for(task, protocol), idx))
+        proto = protocol_for(task, protocol)
+        if "wrist_image" in inputs and not proto.wrist:
+            proto = replace(proto, wrist=True)
+        out.append((task, proto, idx))
     return out

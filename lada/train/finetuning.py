@@ -2,7 +2,9 @@
 from a pretraining checkpoint or from scratch, or the CLIP-RT* objective for the baseline.
 
 Targets are normalised by :class:`lada.train.normalize.ActionNormalizer` (method and statistics go
-into the checkpoint). Held-out metrics: ``l1`` (mean absolute error of the normalised chunk over
+into the checkpoint). A model reading the robot state (``model.inputs``) gets it standardised by
+:class:`lada.train.normalize.StateNormalizer`, its mean/std from the training split (the
+checkpoint's ``state_stats``, applied again by the policy); the wrist frame is not augmented. Held-out metrics: ``l1`` (mean absolute error of the normalised chunk over
 valid steps) against ``l1_mean_action`` (predicting the normalised training mean action for every
 step). CLIP-RT* predicts one action per query: its L1 is over the chunk's first action only, and
 its ``motion_groups`` metrics (per-group accuracy, the gripper command without the previous state, the
@@ -28,22 +30,29 @@ from lada.train.augment import augment, center_crop
 from lada.train.config import FinetuneConfig, diff_keys
 from lada.train.data import BatchStream, _with_features, check_splits, collate, eval_batches, feature_cache, is_map_style
 from lada.train.loop import Job, LogFn, run, seed_everything
-from lada.train.normalize import ActionNormalizer, compute_stats, merge_stats, read_stats
-from lada.train.objectives import FinetuneObjective, motion_class_targets
+from lada.model import OBS_HEAD_PREFIXES
+from lada.train.normalize import ActionNormalizer, StateNormalizer, compute_state_stats, compute_stats, merge_stats, read_stats
+from lada.train.objectives import FinetuneObjective, motion_class_targets, obs_inputs
 from lada.variants import checkpoint_family
 
 # the canonical action's dimensions (lada.actions): end-effector delta position, delta rotation, gripper
 ACTION_DIMS = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
-# model keys a fine-tuning run may change relative to its pretraining checkpoint
-_FINETUNE_MODEL_KEYS = ("chunk", "freeze", "pretrained")
-# the action head and its input normalisation are fine-tuning's own: never taken from pretraining
-_HEAD_KEYS = ("action_head.", "action_norm.")
+# model keys a fine-tuning run may change relative to its pretraining checkpoint (pretraining
+# reads the agentview frame and the instruction only, so the observation inputs may be added here)
+_FINETUNE_MODEL_KEYS = ("chunk", "freeze", "pretrained", "inputs", "state_dim")
+# the action head and its input normalisation are fine-tuning's own: never taken from pretraining;
+# nor are the optional inputs' heads, which pretraining keeps frozen at their zero start
+_HEAD_KEYS = ("action_head.", "action_norm.", *OBS_HEAD_PREFIXES)
 
 
-def _collate(items: list[dict[str, Any]], norm: ActionNormalizer, motion: Any = None) -> dict[str, Any]:
-    """``motion``: CLIP-RT*'s vocabulary (its phrase ids and no-op flags are added), or None."""
+def _collate(items: list[dict[str, Any]], norm: ActionNormalizer, motion: Any = None,
+             state_norm: StateNormalizer | None = None) -> dict[str, Any]:
+    """``motion``: CLIP-RT*'s vocabulary (its phrase ids and no-op flags are added), or None;
+    ``state_norm``: standardises the items' ``state`` (n, D) where the model reads it."""
     batch = collate(items)
     batch["target"] = norm.normalize(batch["actions"].float())                  # (n, K, 7)
+    if state_norm is not None:
+        batch["state"] = state_norm.normalize(batch["state"].float())           # (n, D)
     if motion is not None:
         if "prev_gripper" not in batch:
             raise KeyError("CLIP-RT* fine-tuning needs 'prev_gripper' in the fine-tuning items")
@@ -60,6 +69,22 @@ def _stats_from_data(data: Any, limit: int = 20000) -> dict[str, list[float]]:
         items = (it for _, it in zip(range(limit), data))
     rows = [it["actions"][it["mask"]].numpy() for it in items]
     return compute_stats(np.concatenate(rows))
+
+
+def _state_stats_from_data(data: Any, limit: int = 20000) -> dict[str, list[float]]:
+    """State statistics of (up to ``limit`` items of) a dataset: the fallback for injected data."""
+    if hasattr(data, "state_stats"):
+        return data.state_stats()
+    if is_map_style(data):
+        items = (data[i] for i in range(min(len(data), limit)))
+    else:
+        items = (it for _, it in zip(range(limit), data))
+    rows = []
+    for it in items:
+        if "state" not in it:
+            raise KeyError("the model reads the robot state (model.inputs) and a training item has no 'state'")
+        rows.append(np.asarray(it["state"], dtype=np.float64))
+    return compute_state_stats(np.stack(rows))
 
 
 def load_pretrained(cfg: FinetuneConfig, path: str) -> tuple[Any, dict[str, Any]]:
@@ -87,7 +112,10 @@ def _instructions(sources: Mapping[str, str]) -> list[str]:
     return sorted(found)
 
 
-def build_datasets(cfg: FinetuneConfig, image_size: int, info: D.DistInfo, features: Any = None) -> tuple[Any, Any]:
+def build_datasets(cfg: FinetuneConfig, image_size: int, info: D.DistInfo, features: Any = None,
+                   inputs: tuple[str, ...] = ("image",)) -> tuple[Any, Any]:
+    """(training, held-out) FinetuneDataset of ``cfg.sources``; ``inputs``: the observation
+    inputs the objective reads (the model's, for LaDA; the image only, for CLIP-RT*)."""
     if not cfg.sources:
         raise ValueError("fine-tuning needs data: give cfg.sources (name -> frames dir) or train_data")
     from lada.data.frames import FinetuneDataset
@@ -95,19 +123,20 @@ def build_datasets(cfg: FinetuneConfig, image_size: int, info: D.DistInfo, featu
         None if cfg.task_ratio == 1 else {i: float(cfg.task_ratio) for i in _instructions(cfg.sources)})
     common = dict(sources=dict(cfg.sources), image_size=image_size, chunk=cfg.model.chunk, seed=cfg.seed,
                   heldout_fraction=cfg.heldout_fraction, task_ratio=ratio, rank=info.rank, world_size=info.world_size,
-                  instructions=list(cfg.instructions) if cfg.instructions else None, features=features)
+                  instructions=list(cfg.instructions) if cfg.instructions else None, features=features,
+                  inputs=tuple(inputs), state_dim=cfg.model.state_dim)
     return FinetuneDataset(split="train", decode_cache_mb=cfg.decode_cache_mb, **common), FinetuneDataset(split="heldout", **common)
 
 
 @torch.no_grad()
 def evaluate(objective: FinetuneObjective, data: Any, cfg: FinetuneConfig, norm: ActionNormalizer,
-             batch_size: int) -> dict[str, Any]:
+             batch_size: int, state_norm: StateNormalizer | None = None) -> dict[str, Any]:
     was_training = objective.training
     objective.eval()
     dev = next(objective.parameters()).device
     fam = objective.family
     vocab = getattr(objective, "vocabulary", None)
-    coll = functools.partial(_collate, norm=norm, motion=vocab)
+    coll = functools.partial(_collate, norm=norm, motion=vocab, state_norm=state_norm)
     mean_norm = torch.as_tensor(norm.normalize(np.asarray(norm.stats["mean"], dtype=np.float32)))   # (7,)
     sums = torch.zeros(4, dtype=torch.float64)      # |err| model, |err| mean action, entries, gripper hits
     dims = torch.zeros(2, 7, dtype=torch.float64)   # the same two error sums per action dimension
@@ -117,7 +146,8 @@ def evaluate(objective: FinetuneObjective, data: Any, cfg: FinetuneConfig, norm:
         from lada.train.clip_rt_vocab import GroupTally
         tally = GroupTally(vocab)
     for batch in eval_batches(data, batch_size, cfg.eval_batches, coll):
-        A = at_least_fp32(objective.embed(center_crop(batch["image"], crop).to(dev), batch["instruction"]))
+        A = at_least_fp32(objective.embed(center_crop(batch["image"], crop).to(dev), batch["instruction"],
+                                          **obs_inputs(batch, dev)))
         target, mask = batch["target"], batch["mask"]
         if fam.motion_classes:
             cls = objective.clip_rt.predict(A, class_text, vocab)                  # (n, 7) phrase ids
@@ -183,8 +213,10 @@ def finetune(cfg: FinetuneConfig, out_dir: str | Path, log_fn: LogFn | None = No
     if pre is not None and objective.family.motion_classes and checkpoint_family(pre) is objective.family:
         objective.clip_rt.load_state_dict({k[len("clip_rt."):]: v for k, v in pre["objective"].items()
                                            if k.startswith("clip_rt.")})
+    # the observation inputs this run reads: the model's (LaDA) or the agentview frame (CLIP-RT*)
+    reads = objective.family.inputs(cfg.model.inputs)
     if train_data is None:
-        train_data, heldout_data = build_datasets(cfg, model.image_size, info, feature_cache(cfg, model))
+        train_data, heldout_data = build_datasets(cfg, model.image_size, info, feature_cache(cfg, model), reads)
         check_splits(cfg, train_data, heldout_data, "finetune")
     if heldout_data is None:
         raise ValueError("finetune: heldout_data is required when train_data is given")
@@ -198,7 +230,9 @@ def finetune(cfg: FinetuneConfig, out_dir: str | Path, log_fn: LogFn | None = No
         action_stats = (merge_stats(read_stats(p) for p in cfg.sources.values()) if cfg.sources
                         else _stats_from_data(train_data))
     norm = ActionNormalizer(action_stats, cfg.normalization)
-    coll = functools.partial(_collate, norm=norm, motion=vocab)
+    state_stats = _state_stats_from_data(train_data) if "state" in reads else None
+    state_norm = StateNormalizer(state_stats) if state_stats is not None else None
+    coll = functools.partial(_collate, norm=norm, motion=vocab, state_norm=state_norm)
     stream = BatchStream(train_data, cfg.batch_size, info.rank, info.world_size, cfg.seed, cfg.num_workers, coll)
     term = objective.family.finetune_term
 
@@ -214,8 +248,10 @@ def finetune(cfg: FinetuneConfig, out_dir: str | Path, log_fn: LogFn | None = No
                "clip_rt_vocabulary": vocab.to_dict() if vocab is not None else None,
                "pretrained_from": {"path": str(cfg.pretrained), "step": int(pre["step"]),
                                    "variant": pre.get("variant")} if pre is not None else None}
+    if state_norm is not None:                  # the policy standardises the robot state with these
+        payload["state_stats"] = state_norm.stats
     job = Job(kind="finetune", cfg=cfg, module=objective, stream=stream, forward=forward, weigh=weigh,
-              evaluate=lambda m: evaluate(m, heldout_data, cfg, norm, local), payload=payload,
+              evaluate=lambda m: evaluate(m, heldout_data, cfg, norm, local, state_norm), payload=payload,
               augment=lambda x, g, rows: augment(x, cfg.augment, g, rows),
               inputs=dict(inputs) if inputs is not None else C.inputs_fingerprint(_with_features(cfg), cfg.pretrained))
     return run(job, out_dir, info, log_fn, resume)

@@ -15,6 +15,7 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 import torch
+from lada.data.frames import compute_state_stats  # noqa: F401  (re-exported: the dataset computes it)
 
 STAT_KEYS = ("mean", "std", "min", "max", "q01", "q99")
 _EPS = 1e-8
@@ -105,3 +106,33 @@ class ActionNormalizer:
 
     def state(self) -> dict[str, Any]:
         return {"stats": self.stats, "method": self.method}
+
+
+class StateNormalizer:
+    """Robot state (..., D) -> (s - mean) / std, mean and std of the training split (``state_stats``
+    of the checkpoint), so the state's components reach ``state_proj`` at O(1) whatever their units
+    (metres, radians, finger qpos of a few cm). A dimension with (almost) no spread maps to 0, as
+    the action targets' do."""
+
+    def __init__(self, stats: Mapping[str, Any]) -> None:
+        mean = np.asarray(stats.get("mean", []), dtype=np.float64)
+        std = np.asarray(stats.get("std", []), dtype=np.float64)
+        if mean.ndim != 1 or mean.shape != std.shape or len(mean) == 0 \
+                or not (np.isfinite(mean).all() and np.isfinite(std).all()):
+            raise ValueError(f"state_stats must hold 'mean' and 'std' of equal length D > 0, finite, got {dict(stats)!r}")
+        self.stats = {"mean": mean.tolist(), "std": std.tolist()}
+        self.dim = len(mean)
+        self.mean, self.valid = mean, std > _EPS
+        self.scale = np.where(self.valid, std, 1.0)
+
+    def normalize(self, s: Any) -> Any:
+        """(..., D) numpy or torch -> (..., D) float32 (torch: the input's float dtype and device)."""
+        if s.shape[-1] != self.dim:
+            raise ValueError(f"state must have {self.dim} entries (state_stats), got shape {tuple(s.shape)}")
+        if isinstance(s, torch.Tensor):
+            dt = s.dtype if s.is_floating_point() else torch.float32
+            f = lambda x: torch.as_tensor(x, dtype=dt, device=s.device)
+            y = (s.to(dt) - f(self.mean)) / f(self.scale)
+            return torch.where(torch.as_tensor(self.valid, device=s.device), y, torch.zeros_like(y))
+        y = (np.asarray(s, dtype=np.float32) - self.mean.astype(np.float32)) / self.scale.astype(np.float32)
+        return np.where(self.valid, y, 0.0).astype(np.float32)

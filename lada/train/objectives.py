@@ -61,7 +61,13 @@ class PretrainObjective(nn.Module):
         return self.variant_spec.targets(t, r, g, self.soft_weights)
 
     def embed(self, images: torch.Tensor, instructions: list[str]) -> torch.Tensor:
-        """(n, H, W, 3) uint8, n strings -> (n, E): A for the LaDA variants, the CLIP-RT* context."""
+        """(n, H, W, 3) uint8, n strings -> (n, E): A for the LaDA variants, the CLIP-RT* context.
+
+        Pretraining is the paper's action-representation stage (§3.3), learnt from (V_t, L_t): a
+        model's other observation inputs (``ModelConfig.inputs``: wrist_image, state) are left
+        out here, their heads stay frozen at zero (lada.variants) and fine-tuning trains them."""
+        if tuple(getattr(getattr(self.model, "cfg", None), "inputs", ("image",))) != ("image",):
+            return self.family.embed(self.model, images, instructions, inputs=("image",))
         return self.family.embed(self.model, images, instructions)
 
     def forward(self, images: torch.Tensor, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
@@ -119,12 +125,13 @@ class FinetuneObjective(nn.Module):
             self.vocabulary, self.phrases = None, []    # fitted to the training data: set_vocabulary
         _freeze(model, self.family.finetune_frozen)
 
-    def embed(self, images: torch.Tensor, instructions: list[str]) -> torch.Tensor:
-        return self.family.embed(self.model, images, instructions)
+    def embed(self, images: torch.Tensor, instructions: list[str], **obs: Any) -> torch.Tensor:
+        """``obs``: the batch's other observation inputs (:func:`obs_inputs`), for a family that reads them."""
+        return self.family.embed(self.model, images, instructions, **obs)
 
     def forward(self, images: torch.Tensor, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
         dev = images.device
-        A = self.embed(images, batch["instruction"])
+        A = self.embed(images, batch["instruction"], **obs_inputs(batch, dev))
         if self.family.motion_classes:
             return {"L_CL": _clip_rt_term(self, A, batch, dev)}
         pred = at_least_fp32(self.model.predict_actions(A))                     # (n, K, 7)
@@ -133,6 +140,18 @@ class FinetuneObjective(nn.Module):
         # sum / (global count / W): DDP's mean over ranks then equals the global masked mean
         count = D.sum_over_ranks(mask.sum()) / max(1, _world())
         return {"L1": ((pred - target).abs() * mask).sum() / count.clamp_min(1.0)}
+
+
+def obs_inputs(batch: dict[str, Any], device: Any) -> dict[str, torch.Tensor]:
+    """The batch's optional observation inputs as ``LadaModel.embed_obs`` keywords on ``device``:
+    ``wrist`` (the wrist frames (n, S, S, 3) uint8 or their cached features (n, F)) and ``state``
+    (n, D) standardised; empty for a batch of agentview frames only."""
+    out = {}
+    if "wrist_image" in batch:
+        out["wrist"] = batch["wrist_image"].to(device)
+    if "state" in batch:
+        out["state"] = batch["state"].to(device)
+    return out
 
 
 def _world() -> int:

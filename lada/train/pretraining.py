@@ -20,6 +20,11 @@ its targets' entropy H (the floor), ``excess = L − H`` and the uniform predict
 for CLIP-RT*'s sigmoid BCE (L_CL) H = 0 and the reference is the constant prediction at the
 base rate 7/P (seven positives, one per group, of the vocabulary's P phrases; a binary entropy),
 the best that knows nothing of the frame.
+
+Observation inputs: pretraining is the paper's action-representation stage, learnt from (V_t, L_t):
+it reads the agentview frame and the instruction only, whatever ``model.inputs`` names. The heads
+of the other inputs (wrist frame, robot state) stay frozen at their zero start here and are
+trained by fine-tuning (lada.train.objectives.PretrainObjective.embed, lada.variants).
 """
 
 from __future__ import annotations

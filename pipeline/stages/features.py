@@ -61,6 +61,8 @@ def features(
             meta = compute_features(frames, model, out, batch_size=batch_size, progress=progress)
             result = {k: meta[k] for k in ("frames", "distinct_frames", "feature_dim", "image_size", "seconds")}
             result["frames_per_s"] = round(meta["distinct_frames"] / max(meta["seconds"], 1e-9), 1)
+            if meta.get("wrist_frames"):          # frames rendered with the wrist camera (`lada demos --wrist`)
+                result["wrist_frames"] = meta["wrist_frames"]
             tr.log_metrics_json(metrics, result)
     except (ValueError, FileNotFoundError) as e:
         typer.echo(f"features failed: {e}", err=True)

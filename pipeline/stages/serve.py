@@ -52,9 +52,9 @@ def ui(
     import subprocess
     import sys
 
-    from pipeline import tracking
+    from pipeline import tagging, tracking
     uri = tracking.tracking_uri()
-    address = tracking.ui_address(f"http://{host}:{port}", uri)
+    address = tagging.ui_address(f"http://{host}:{port}", uri)
     typer.echo(address)
     if print_only:
         return
