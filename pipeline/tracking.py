@@ -242,9 +242,10 @@ class StageRun:
 
     def log_metrics_json(self, path: str | os.PathLike[str], metrics: Mapping[str, Any]) -> None:
         """Write the DVC metrics JSON (:func:`pipeline.outputs.write_metrics`), then mirror its
-        numeric leaves and the file itself to MLflow."""
+        numeric leaves and the file itself to MLflow. The ``host`` record goes to MLflow as
+        ``lada.host.*`` tags, not as metrics: a core count is not a result to plot."""
         p = outputs.write_metrics(path, metrics)
-        self.log_metrics(metrics)
+        self.log_metrics({k: v for k, v in metrics.items() if k != "host"})
         self.log_artifact(p, "metrics")
 
     def log_artifact(self, path: str | os.PathLike[str], artifact_path: str | None = None) -> None:

@@ -193,6 +193,8 @@ def test_two_stage_pipeline_against_a_real_mlflow_server(tmp_path, monkeypatch):
         assert [(m["step"], round(m["value"], 4)) for m in hist["metrics"]] == [(0, 1.0), (1, 0.5), (2, 0.3333)]
         # The DVC metrics JSON and the MLflow metrics are the same dict.
         on_disk = json.loads(metrics_path.read_text())
+        host = on_disk.pop("host")   # the file also names what it ran on (a record, not a metric)
+        assert host["cores"] >= 1 and host["packages"]["torch"]
         assert on_disk == eval_metrics
         ev = {m["key"]: m["value"] for m in by_name["eval_libero@lada"]["data"]["metrics"]}
         assert ev == T.numeric_items(on_disk) == {"suite.libero_goal.success_rate": 0.5, "suite.libero_goal.ci_low": 0.1,

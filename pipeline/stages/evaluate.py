@@ -288,6 +288,9 @@ def eval(  # noqa: A001 -- the stage is called `lada eval`
                   **({"policy_server": served} if served is not None else {}),
                   **provenance(params), "suites": chosen, "tasks": task_ids,
                   "trials_per_task": n_trials, "perturb": list(perturbations), **summary}
+        # summary.json and the DVC metrics file are one record: both name the host they ran on.
+        from lada.hostinfo import host_info
+        result["host"] = host_info()
         atomic_write_json(out / "summary.json", result, default=str)
         run.log_metrics_json(metrics_path, result)
     typer.echo(f"{stage}@{variant}: overall {result['overall']['success_rate']:.3f} "
