@@ -11,7 +11,7 @@ stages:
       cmd: >-
         lada demos --suite ${key} --tasks ${item.tasks} --per-task ${item.per_task}
         --workers ${demos.workers} --frame-stride ${demos.frame_stride}
-        --image-encoding ${demos.image_encoding} --out data/demos/${key}
+        --image-encoding ${demos.image_encoding} --views ${item.views} --out data/demos/${key}
       deps:                                # lada/sim: lada.sim.demos.recording_sources() (not the evaluator); then
                                            # the RLDS writer and the stage module (tests/test_flows.py)
         - lada/sim/__init__.py
@@ -86,6 +86,7 @@ stages:
         - lada/data/frames.py
         - lada/data/schema.py
         - lada/model.py
+        - lada/spatial.py
         - lada/obs_inputs.py
         - lada/model_configs
         - lada/towers.py
@@ -112,6 +113,7 @@ stages:
         - lada/hashing.py
         - lada/fileio.py
         - lada/model.py
+        - lada/spatial.py
         - lada/obs_inputs.py
         - lada/towers.py
         - lada/losses.py
@@ -151,6 +153,7 @@ stages:
         - lada/hashing.py
         - lada/fileio.py
         - lada/model.py
+        - lada/spatial.py
         - lada/obs_inputs.py
         - lada/towers.py
         - lada/losses.py
@@ -174,6 +177,7 @@ stages:
         - finetune.normalization
         - finetune.threads
         - finetune.freeze
+        - finetune.inputs
         - finetune.feature_root
         - finetune.benchmarks.${item.benchmark}
       outs:
@@ -211,6 +215,7 @@ stages:
       - finetune.normalization
       - finetune.threads
       - finetune.freeze
+      - finetune.inputs
       - finetune.feature_root
       - finetune.benchmarks.goal_r0
       - finetune.benchmarks.goal_r20
@@ -288,6 +293,7 @@ stages:
         - lada/fileio.py
         - lada/stats.py
         - lada/model.py
+        - lada/spatial.py
         - lada/obs_inputs.py
         - lada/towers.py
         - lada/data/features.py
@@ -334,6 +340,7 @@ stages:
         - lada/stats.py
         - pipeline/stages/studies.py
         - lada/model.py
+        - lada/spatial.py
         - lada/obs_inputs.py
         - lada/towers.py
         - lada/data/features.py
@@ -374,6 +381,7 @@ stages:
         - lada/stats.py
         - pipeline/stages/studies.py
         - lada/model.py
+        - lada/spatial.py
         - lada/obs_inputs.py
         - lada/towers.py
         - lada/data/features.py
@@ -432,6 +440,7 @@ stages:
         - lada/fileio.py
         - lada/stats.py
         - lada/model.py
+        - lada/spatial.py
         - lada/obs_inputs.py
         - lada/towers.py
         - lada/data/features.py
@@ -472,6 +481,7 @@ stages:
         - lada/fileio.py
         - lada/stats.py
         - lada/model.py
+        - lada/spatial.py
         - lada/obs_inputs.py
         - lada/towers.py
         - lada/data/features.py
@@ -507,6 +517,7 @@ stages:
       - data/labelled
       - lada/embeddings.py
       - lada/model.py
+      - lada/spatial.py
       - lada/obs_inputs.py
       - lada/towers.py
       - lada/data/features.py

@@ -54,22 +54,23 @@ demos:                           # `lada demos` per corpus: scripted experts, re
     # experts on the 50 official init states (docs/experts.md). With the random-init tiny towers
     # this failed (few demonstrations of many tasks: every rollout failed); issue 38 gives it the
     # pretrained, frozen towers
-    libero_spatial: {tasks: "0,2,3", per_task: 20}   # bowl between plate and ramekin / table centre / on the cookie box
-    libero_object: {tasks: "0,1,2", per_task: 20}    # alphabet soup / cream cheese / salad dressing into the basket
-    libero_goal: {tasks: "1,2,4,5,9", per_task: 20}  # 1, 4, 9: Table 1 (bowl on the stove, bowl on top of the
+    libero_spatial: {tasks: "0,2,3", per_task: 20, views: image}   # bowl between plate and ramekin / table centre / on the cookie box
+    libero_object: {tasks: "0,1,2", per_task: 20, views: image}    # alphabet soup / cream cheese / salad dressing into the basket
+    libero_goal: {tasks: "1,2,4,5,9", per_task: 20, views: image}  # 1, 4, 9: Table 1 (bowl on the stove, bowl on top of the
                                                      # cabinet, wine bottle on the rack); 2 and 5: the
                                                      # generalization study's held-out instructions
-    libero_10: {tasks: "0,2,5", per_task: 20}        # soup + sauce into the basket / stove + moka pot / book into the caddy
-    libero_90: {tasks: "0-2", per_task: 2}         # pretraining corpus (with MimicGen)
-    Coffee_D0: {tasks: "0", per_task: 2}
-    Coffee_D1: {tasks: "0", per_task: 2}
-    Stack_D0: {tasks: "0", per_task: 30}           # MimicGen's shortest task (108 expert steps)
-    Stack_D1: {tasks: "0", per_task: 2}
-    StackThree_D0: {tasks: "0", per_task: 4}
-    StackThree_D1: {tasks: "0", per_task: 4}
-    Threading_D0: {tasks: "0", per_task: 4}
-    ThreePieceAssembly_D0: {tasks: "0", per_task: 2}
-    ThreePieceAssembly_D1: {tasks: "0", per_task: 2}
+    libero_10: {tasks: "0,2,5", per_task: 20, views: image}        # soup + sauce into the basket / stove + moka pot / book into the caddy
+    libero_90: {tasks: "0-2", per_task: 2, views: image}         # pretraining corpus (with MimicGen)
+    Coffee_D0: {tasks: "0", per_task: 2, views: "image,wrist_image"}
+    Coffee_D1: {tasks: "0", per_task: 2, views: "image,wrist_image"}
+    Stack_D0: {tasks: "0", per_task: 50, views: "image,wrist_image"}  # MimicGen's shortest task (108 expert
+                                                   # steps); 50 demos, 6000 steps: 2/20, 150: 0/20 (docs/measurements.md)
+    Stack_D1: {tasks: "0", per_task: 2, views: "image,wrist_image"}
+    StackThree_D0: {tasks: "0", per_task: 4, views: "image,wrist_image"}
+    StackThree_D1: {tasks: "0", per_task: 4, views: "image,wrist_image"}
+    Threading_D0: {tasks: "0", per_task: 4, views: "image,wrist_image"}
+    ThreePieceAssembly_D0: {tasks: "0", per_task: 2, views: "image,wrist_image"}
+    ThreePieceAssembly_D1: {tasks: "0", per_task: 2, views: "image,wrist_image"}
 
 datasets:                        # `lada ingest` per dataset: a TFDS/RLDS version dir + its registry entry
   libero_spatial: {source: data/demos/libero_spatial/libero_spatial/1.0.0, entry: libero_sim}
@@ -137,6 +138,11 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
   checkpoint_every: 500
   optim: {lr: 0.001, warmup_steps: 20}
   freeze: towers                 # model.freeze for fine-tuning only (the paper fine-tunes everything)
+  inputs: [image, state]         # model.inputs for fine-tuning only (pretraining reads (V_t, L_t)): the
+                                 # 8-D robot state too. Table 1's LaDA with it 41/84 against 25/84 on the
+                                 # same pretraining and episodes, paired +19.0 pp [+6.7, +30.5] (docs/
+                                 # measurements.md); MimicGen's benchmarks add the wrist camera. CLIP-RT*
+                                 # reads the agentview frame only, as published
   feature_root: data/features
   augment: {enabled: false}      # OpenVLA's augmentation (paper profile); off at this data scale
   normalization: mean_std        # action targets (a - mean) / std: no clamp, so every recorded action
@@ -159,6 +165,7 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
         "put the wine bottle on top of the cabinet": 0.0
     mimicgen:                    # multi-task over the nine MimicGen variants
       chunk: 4
+      inputs: [image, wrist_image, state]   # Phoenix's protocol: both cameras and the robot state
       steps: 800
       sources:
         Coffee_D0: data/labelled/Coffee_D0
@@ -202,13 +209,14 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
         "push the plate to the front of the stove": 1.0
         "put the wine bottle on top of the cabinet": 1.0
     # multi-task study: single-task fine-tunes (the multi-task model is `mimicgen` above)
-    single_Stack: {chunk: 4, steps: 300, heldout_fraction: 0.1, sources: {Stack_D0: data/labelled/Stack_D0}}
+    single_Stack: {chunk: 4, inputs: [image, wrist_image, state], steps: 6000, heldout_fraction: 0.1,
+                   sources: {Stack_D0: data/labelled/Stack_D0}}   # 2000 steps: 0/6, 6000: 2/20 (issue 40)
     twin:                        # the real-robot twin (params twin), from LaDA's pretraining as the paper's robot
       chunk: 4
       steps: 1500
       sources: {CubeInBox: data/labelled/CubeInBox}
-    single_StackThree: {chunk: 4, steps: 100, heldout_fraction: 0.25, sources: {StackThree_D0: data/labelled/StackThree_D0}}
-    single_Threading: {chunk: 4, steps: 100, heldout_fraction: 0.25, sources: {Threading_D0: data/labelled/Threading_D0}}
+    single_StackThree: {chunk: 4, inputs: [image, wrist_image, state], steps: 100, heldout_fraction: 0.25, sources: {StackThree_D0: data/labelled/StackThree_D0}}
+    single_Threading: {chunk: 4, inputs: [image, wrist_image, state], steps: 100, heldout_fraction: 0.25, sources: {Threading_D0: data/labelled/Threading_D0}}
 
 # ---- evaluation (protocols of DESIGN.md; fewer tasks and trials in this profile) ------------------
 eval:                            # protocols of DESIGN.md; fewer tasks and trials in this profile

@@ -5,11 +5,12 @@ or none, never half a file: DVC would hash the torn file as the stage's output a
 would read it. So the bytes go to a temporary file in the same folder (same filesystem), are
 flushed and fsynced, and only then moved onto the path with ``os.replace``, which is atomic.
 
-The temporary name comes from :func:`tempfile.mkstemp`, unique per call: a fixed name such as
-``.x.tmp`` collides when two processes write the same file at once (parallel stages, a worker
-pool), one replacing or truncating the other's half-written temporary; mkstemp's never does.
-mkstemp makes its file 0600; it is given the mode a plain ``open()`` would (0666 less the umask)
-before the replace, so outputs stay readable by the group/others as before.
+The temporary name is unique per call (the process id and random bytes, created with ``O_EXCL``):
+a fixed name such as ``.x.tmp`` collides when two processes write the same file at once (parallel
+stages, a worker pool), one replacing or truncating the other's half-written temporary. It is
+created with mode 0666 and the kernel applies the process's umask, as a plain ``open()`` would,
+so outputs stay readable by the group/others (``tempfile.mkstemp`` makes 0600, and restoring the
+mode needs the umask, which can only be read by setting it: a race with other threads).
 
 Standard library only: ``lada`` never imports dvc, prefect, mlflow or ``pipeline``.
 """
@@ -18,14 +19,22 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
+import secrets
 from pathlib import Path
 from typing import Any, Callable
 
 __all__ = ["atomic_write", "atomic_write_json"]
 
-_UMASK = os.umask(0o022)         # read once, at import: os.umask can only be read by setting it
-os.umask(_UMASK)
+
+
+def _create_temporary(folder: Path, name: str) -> tuple[int, str]:
+    """An fd open for writing on a new, uniquely named file in ``folder`` (mode 0666 less the umask)."""
+    while True:
+        tmp = str(folder / f".{name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+        try:
+            return os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666), tmp
+        except FileExistsError:        # 2^-32 a try: draw another name
+            continue
 
 
 def atomic_write(path: str | os.PathLike[str], data: str | bytes) -> Path:
@@ -33,13 +42,12 @@ def atomic_write(path: str | os.PathLike[str], data: str | bytes) -> Path:
     folders; on any failure the temporary file is removed and the old ``path`` is untouched."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
+    fd, tmp = _create_temporary(p.parent, p.name)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data.encode("utf-8") if isinstance(data, str) else data)
             f.flush()
             os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, p)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

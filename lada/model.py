@@ -41,6 +41,7 @@ import torch.nn.functional as F
 from lada import obs_inputs
 from lada.obs_inputs import OBS_HEAD_PREFIXES, OBS_INPUTS  # noqa: F401  (re-exported)
 from lada.primitives import PrimitiveSpec
+from lada.spatial import SpatialProjection  # noqa: F401  (re-exported: lada.model.SpatialProjection)
 
 _CONFIG_DIR = Path(__file__).parent / "model_configs"
 FREEZE_CHOICES = ("none", "vision", "text", "all", "towers")
@@ -119,32 +120,6 @@ class FiLM(nn.Module):
     def forward(self, v: torch.Tensor, l: torch.Tensor) -> torch.Tensor:   # (B, D), (B, C) -> (B, D)
         gamma, beta = self.proj(l).chunk(2, dim=-1)
         return v * (1 + gamma) + beta
-
-
-class SpatialProjection(nn.Module):
-    """The image head of ``image_pool: spatial``: the trunk's last-block map (B, C, h, w), or its
-    flattening (B, C*h*w) as the feature cache stores it, -> (B, E).
-
-    A 1x1 convolution reduces the channels, and one Linear reads the reduced map cell by cell,
-    so the embedding keeps *where* things are. A global average pool keeps only *what*: with it
-    the frozen Lite0 trunk's policy went to a black bowl in none of 21 libero_spatial episodes
-    (whose tasks differ only in which of two identical bowls) and solved 13/21 of libero_object's
-    (different objects) (reports at 2ca64b5). robomimic's visuomotor policies keep the map for
-    the same reason (a spatial softmax over ResNet features)."""
-
-    def __init__(self, channels: int, grid: tuple[int, int], embed_dim: int, reduced: int = 64) -> None:
-        super().__init__()
-        self.channels, self.grid = channels, tuple(grid)
-        self.reduce = nn.Conv2d(channels, reduced, kernel_size=1)
-        self.proj = nn.Linear(reduced * self.grid[0] * self.grid[1], embed_dim)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:                # (B, C, h, w) | (B, C*h*w) -> (B, E)
-        if x.ndim == 2:
-            x = x.view(x.shape[0], self.channels, *self.grid)
-        if tuple(x.shape[1:]) != (self.channels, *self.grid):
-            raise ValueError(f"SpatialProjection expects (B, {self.channels}, {self.grid[0]}, {self.grid[1]}) "
-                             f"trunk maps, got {tuple(x.shape)}")
-        return self.proj(F.gelu(self.reduce(x)).flatten(1))
 
 
 def mlp(inp: int, hidden: int, out: int) -> nn.Sequential:
@@ -233,7 +208,9 @@ class LadaModel(nn.Module):
         over = towers.build_overrides(base)
         wheels = cfg.pretrained == "wheels" and not weights_follow
         pre = towers.PREPROCESS.get(cfg.clip_model)
-        with towers.quiet_transformers():
+        # OpenCLIP says the model starts at random: false when the trunk's ImageNet weights or a
+        # checkpoint's are loaded right after
+        with towers.quiet_transformers(), _quiet_random_init(weights_follow or wheels):
             clip = oc.create_model(cfg.clip_model, pretrained=None, pretrained_text=wheels,
                                    force_preprocess_cfg=pre, **over)
         if wheels:

@@ -5,7 +5,7 @@ The paper's policy reads (V_t, L_t): one agentview frame and the instruction, ``
 
 * ``wrist_image``: the wrist camera's frame, through the agentview's image trunk (shared, frozen
   with it: the feature cache holds both cameras' trunk features) and a projection head of its own
-  of the agentview head's kind (a :class:`lada.model.SpatialProjection` with ``image_pool:
+  of the agentview head's kind (a :class:`lada.spatial.SpatialProjection` with ``image_pool:
   spatial``, a copy of the timm tower's pooled head otherwise; a model of one piece, an OpenCLIP
   ResNet or ViT, runs its whole tower and a Linear (E, E) of its own);
 * ``state``: the robot state (``state_dim`` = 8: eef position 3, eef axis-angle 3, finger qpos 2,
@@ -25,6 +25,8 @@ from typing import Any
 
 import torch
 import torch.nn as nn
+
+from lada.spatial import SpatialProjection
 
 # the observation inputs a model may read; "image" (the agentview frame) is always one of them
 OBS_INPUTS = ("image", "wrist_image", "state")
@@ -66,8 +68,8 @@ def build_heads(model: Any, clip: nn.Module, embed_dim: int) -> None:
         agent = clip.visual.head if model.towers is not None else None
         if agent is None:
             head: nn.Module = nn.Linear(embed_dim, embed_dim)
-        elif hasattr(agent, "grid") and hasattr(agent, "channels"):     # a SpatialProjection: a fresh one
-            head = type(agent)(agent.channels, agent.grid, embed_dim)
+        elif isinstance(agent, SpatialProjection):      # a fresh one of the same shape
+            head = SpatialProjection(agent.channels, agent.grid, embed_dim)
         else:
             head = copy.deepcopy(agent)
         model.wrist_head = zero_last_linear(head)

@@ -78,7 +78,7 @@ def checkpoint_inputs(path: str | Path) -> tuple[str, ...]:
     reads no other (CLIP-RT*). What the evaluator must render (lada.sim.episode.factory_inputs)."""
     from lada.model import ModelConfig
     from lada.train import checkpoint as C
-    ck = C.load(path)
+    ck = C.load(path, mmap=True)          # the config only: the weights are not read
     family = checkpoint_family(ck)
     inputs = ModelConfig.from_params(dict(ck["config"]["model"], pretrained=None)).inputs
     return family.inputs(inputs) if family is not None else inputs
@@ -293,7 +293,7 @@ def load_policy(path: str | Path, action_space: str = "osc_pose", device: str = 
     """The right policy class for a checkpoint: its variant's (lada.variants; LadaPolicy, whose
     check names what is wrong, for a checkpoint of no known variant)."""
     from lada.train import checkpoint as C
-    family = checkpoint_family(C.load(path))
+    family = checkpoint_family(C.load(path, mmap=True))   # which class: the config only
     cls = family.policy_class() if family is not None else LadaPolicy
     try:
         return cls.from_checkpoint(path, action_space, device=device)

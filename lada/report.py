@@ -108,6 +108,7 @@ class MeasuredRow:
     params: str | None = None
     episodes: Mapping[str, int] | None = None      # episode key -> 0|1 over the row's columns
     paired: PairedDiff | None = None               # LaDA - this row, on the same episodes
+    inputs: tuple[str, ...] | None = None          # what the policy read besides the instruction
 
 
 def _source(m: Mapping[str, Any] | None) -> str:
@@ -136,8 +137,10 @@ def measured_rows(metrics: Iterable[Mapping[str, Any]], benchmark: str, suites: 
         per = (m or {}).get("per_suite", (m or {}).get("suite", {}))
         vals = tuple(rate_from_block(per.get(s), f"{(m or {}).get('_file', benchmark)}:{s}") for s in suites)
         eps = {k: int(x) for k, x in ((m or {}).get("episodes") or {}).items() if k.split("/")[0] in suites}
+        inputs = (m or {}).get("policy_inputs")
         rows.append(MeasuredRow(v, V.label(v), _source(m), vals, pooled(vals),
-                                _fmt_params((m or {}).get("n_params")), eps or None))
+                                _fmt_params((m or {}).get("n_params")), eps or None,
+                                inputs=tuple(inputs) if inputs else None))
     return with_paired(rows)
 
 
@@ -206,7 +209,7 @@ TABLES = {
     "libero": TableSpec("Table 1: LIBERO success rate (%)", "tab:libero_results", R.LIBERO_COLUMNS,
                         R.LIBERO_SUITES, R.LIBERO, "libero", with_params=True, paired=True),
     "mimicgen": TableSpec("Table 2: MimicGen success rate (%)", "tab:mimicgen_results", R.MIMICGEN_COLUMNS,
-                          R.MIMICGEN_TASKS, R.MIMICGEN, "mimicgen", decimals=0, wide=True),
+                          R.MIMICGEN_TASKS, R.MIMICGEN, "mimicgen", decimals=0, wide=True, paired=True),
     "ablation": TableSpec("Table 3: ablation of LaDA's components on LIBERO, success rate (%)",
                           "tab:ablation_libero", R.LIBERO_COLUMNS, R.LIBERO_SUITES, R.ABLATION, "libero",
                           paired=True),
@@ -227,6 +230,11 @@ def _notes(spec: TableSpec, rows: Sequence[MeasuredRow]) -> list[str]:
         if unpaired:
             notes.append(f"Episodes without a partner in the other variant (left out of the paired column): "
                          f"{', '.join(map(str, unpaired))}.")
+    reads = {row.model: row.inputs for row in rows if row.inputs}
+    if reads:   # the paper's LaDA reads (V_t, L_t): the agentview frame and the instruction
+        notes.append("Observations each measured policy read besides the instruction: " + "; ".join(
+            f"{m}: {', '.join(i)}" for m, i in reads.items()) + " (image = agentview; the paper's LaDA reads "
+            "the agentview frame only, MimicGen's protocol gives wrist_image and state too).")
     if any(r is None for row in rows for r in row.values):
         notes.append(f"{DASH} = not measured (no evaluation result for that variant/column); never read it as 0.")
     return notes

@@ -29,7 +29,7 @@ demos:                           # scripted-expert demonstrations: MimicGen only
     Threading_D0: {per_task: 1000}
     ThreePieceAssembly_D0: {per_task: 1000}
     ThreePieceAssembly_D1: {per_task: 1000}
-    +CubeInBox: {tasks: "0", per_task: 100}   # the paper's real robot: 100 human demonstrations
+    +CubeInBox: {tasks: "0", per_task: 100, views: image}   # the paper's real robot: 100 human demonstrations
 datasets:                        # LIBERO from OpenVLA's no-noops RLDS; pretraining from four OXE datasets,
   ~libero_spatial:               # those whose action conventions lada/data/oxe_registry.yaml converts
   ~libero_object:                # without guessing (it says why the others are left out)

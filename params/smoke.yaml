@@ -9,7 +9,7 @@ demos:
   corpora:                       # two corpora feed every stage: one LIBERO suite, one MimicGen variant
     libero_goal: {per_task: 2}   # tasks 1, 4, 9 (Table 1's) and 2, 5 (the generalization study's instructions)
     Stack_D0: {per_task: 2}      # Table 2 and the multi-task study
-    +CubeInBox: {tasks: "0", per_task: 2}   # the real-robot twin (Table R2; params/twin.yaml)
+    +CubeInBox: {tasks: "0", per_task: 2, views: image}   # the real-robot twin (Table R2; params/twin.yaml)
     ~libero_spatial:
     ~libero_object:
     ~libero_10:

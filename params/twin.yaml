@@ -9,7 +9,7 @@
 profile: default (small-scale) + twin
 demos:
   corpora:
-    +CubeInBox: {tasks: "0", per_task: 40}        # paper: 100 human demonstrations
+    +CubeInBox: {tasks: "0", per_task: 40, views: image}        # paper: 100 human demonstrations
 datasets:
   +CubeInBox: {source: data/demos/CubeInBox/CubeInBox/1.0.0, entry: mimicgen_sim}
 finetune_runs:

@@ -125,7 +125,7 @@ def _check_latex(tex: str, ncols: int) -> None:
                          .replace("&", "")), "unescaped special character"
 
 
-@pytest.mark.parametrize("name, ncols", [("libero", 9), ("mimicgen", 12), ("ablation", 8)])   # + the paired column
+@pytest.mark.parametrize("name, ncols", [("libero", 9), ("mimicgen", 13), ("ablation", 8)])   # + the paired column
 def test_latex_tables_are_well_formed_and_compile_if_pdflatex(tmp_path, name, ncols):
     metrics = [_libero("lada", {"libero_spatial": 5, "libero_goal": 3}),
                {"benchmark": "mimicgen", "variant": "clip_rt", "profile": "p_1", "commit": "abc", "dirty": True,

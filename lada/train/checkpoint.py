@@ -109,14 +109,16 @@ class CheckpointNotFound(CheckpointError, FileNotFoundError):
     """No file at the checkpoint's path."""
 
 
-def load(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+def load(path: str | Path, map_location: str | torch.device = "cpu", mmap: bool = False) -> dict[str, Any]:
     """Read one of our checkpoints (``weights_only=True``: tensors and plain types only); any file
-    that is not one raises :class:`CheckpointError`."""
+    that is not one raises :class:`CheckpointError`. ``mmap``: map the file instead of reading it,
+    so a caller that wants the config and metadata only does not read the weights (a fine-tuned
+    checkpoint is ~110 MB; the evaluator asks several questions of it before any episode)."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointNotFound(f"checkpoint not found: {path}")
     try:
-        ck = torch.load(path, map_location=map_location, weights_only=True)
+        ck = torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
     except Exception as e:  # noqa: BLE001 - re-raised with the file named
         # torch's own message is a page long (weights_only advice); its type says enough
         raise CheckpointError(f"cannot read checkpoint {path}: not a torch.save file of tensors and plain "

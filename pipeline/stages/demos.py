@@ -36,7 +36,9 @@ def demos(
     image_size: Optional[int] = typer.Option(None, help="rendered frame size (square; default: params "
                                              "render.image_size.<benchmark>, shared with evaluation, else 128)"),
     frame_stride: int = typer.Option(1, help="render and keep every k-th step"),
-    wrist: bool = typer.Option(False, help="also render the wrist camera"),
+    views: str = typer.Option("image", help="RLDS image features to render, joined by commas: image (the "
+                              "agentview camera, always) and wrist_image (the eye-in-hand camera)"),
+    wrist: bool = typer.Option(False, help="also render the wrist camera (as --views image,wrist_image)"),
     image_encoding: str = typer.Option("jpeg", help="jpeg or png"),
     params: Path = typer.Option(Path("params.yaml"), help="params file: its `render` section (reflections, "
                                 "multisample), shared with the evaluation stages, sets the render options"),
@@ -47,6 +49,12 @@ def demos(
     """Generate (resumably) or report scripted-expert demonstrations for a suite."""
     from lada.sim.base import known_suites
 
+    wanted = [v.strip() for v in views.split(",") if v.strip()]
+    bad = [v for v in wanted if v not in ("image", "wrist_image")]
+    if bad or "image" not in wanted:
+        typer.echo(f"lada demos: --views {views!r}: the views are image (required) and wrist_image", err=True)
+        raise typer.Exit(code=2)
+    wrist = wrist or "wrist_image" in wanted
     if suite not in known_suites():       # one line, before any simulator is built
         typer.echo(f"lada demos: unknown suite {suite!r}; known: {', '.join(known_suites())}", err=True)
         raise typer.Exit(code=2)

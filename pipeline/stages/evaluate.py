@@ -97,7 +97,7 @@ def check_checkpoint(path: Path) -> None:
     from lada.policy import load_policy
     from lada.train import checkpoint as C
     try:
-        ck = C.load(path)
+        ck = C.load(path, mmap=True)   # its kind; load_policy reads the weights
         if ck["kind"] != "finetune":
             raise ValueError(f"{path} is a {ck['kind']} checkpoint; lada eval needs a fine-tuned one "
                              f"(models/finetune/<variant>-<benchmark>/model.pt)")
@@ -230,7 +230,7 @@ def _served_policy(url: str, benchmark: str) -> dict[str, Any]:
         _fail(f"{url} serves action space {meta.get('action_space')!r}; the simulator steps osc_pose")
     if meta.get("benchmark") not in (benchmark, "unknown", None):
         _fail(f"{url} serves a {meta.get('benchmark')} checkpoint, not {benchmark}")
-    keep = ("checkpoint", "checkpoint_sha256", "variant", "benchmark", "action_space", "chunk")
+    keep = ("checkpoint", "checkpoint_sha256", "variant", "benchmark", "action_space", "chunk", "inputs")
     return {"url": url, **{k: meta.get(k) for k in keep}}
 
 
@@ -278,6 +278,7 @@ def eval(  # noqa: A001 -- the stage is called `lada eval`
     check_request(benchmark, variant, chosen, task_ids, n_trials, n_workers, params, checkpoint)
     with tracking.stage_run(stage, variant, params, keys=[k for k in ("profile", "eval") if k in params]) as run:
         from lada.fileio import atomic_write_json
+        from lada.policy import checkpoint_inputs
         from lada.sim.base import get_suite
 
         chosen_tasks = [t for s in chosen for t in get_suite(s)
@@ -286,6 +287,9 @@ def eval(  # noqa: A001 -- the stage is called `lada eval`
         result = {"benchmark": benchmark, "variant": variant,
                   "checkpoint": str(checkpoint) if served is None else served["checkpoint"],
                   **({"policy_server": served} if served is not None else {}),
+                  # what the policy read besides the instruction (the tables' notes name it)
+                  "policy_inputs": list(served.get("inputs") or ("image",)) if served is not None
+                  else list(checkpoint_inputs(checkpoint)),
                   **provenance(params), "suites": chosen, "tasks": task_ids,
                   "trials_per_task": n_trials, "perturb": list(perturbations), **summary}
         # summary.json and the DVC metrics file are one record: both name the host they ran on.

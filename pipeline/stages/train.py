@@ -3,8 +3,9 @@ write the metrics JSON (rank 0 only under torchrun). Orchestration only.
 
 params.yaml sections read: ``model``, ``primitives``, ``pretrain`` (with optional per-variant
 overrides under ``pretrain.variants.<variant>``) and ``finetune`` (with per-benchmark
-``finetune.benchmarks.<benchmark>``: ``sources``, ``chunk`` and any overrides). ``chunk`` and
-``freeze`` given in ``finetune`` or a benchmark override the ``model`` section for fine-tuning only.
+``finetune.benchmarks.<benchmark>``: ``sources``, ``chunk`` and any overrides). ``chunk``,
+``freeze`` and ``inputs`` given in ``finetune`` or a benchmark override the ``model`` section for
+fine-tuning only (MimicGen's policies read the wrist frame and the robot state, as its protocol).
 The top-level ``seed`` (``$LADA_SEED`` overrides it) is every run's seed.
 """
 
@@ -188,7 +189,7 @@ def _finetune_config(p: dict[str, Any], params_path: Path, variant: str, benchma
     section = dict(p.get("finetune") or {})
     bench = dict((section.pop("benchmarks", None) or {})[benchmark] or {})
     model = dict(p.get("model") or {})
-    for key in ("chunk", "freeze"):             # fine-tuning's own model keys: section, then benchmark
+    for key in ("chunk", "freeze", "inputs"):   # fine-tuning's own model keys: section, then benchmark
         for src in (section, bench):
             if key in src:
                 model[key] = src.pop(key)
