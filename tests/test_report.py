@@ -245,7 +245,8 @@ def test_eval_stage_summary_feeds_the_tables(tmp_path, monkeypatch):
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[1].startswith("measured · test (tiny) · ")
     assert cells[4] in ("0.0 (0.0–79.3)", "100.0 (20.7–100.0)")          # S_D0: one episode
-    assert cells[2] == "—" and cells[-1] == "—"                           # C_D0 not run, so no Avg
+    assert cells[2] == "—" and cells[-2] == "—"                           # C_D0 not run, so no Avg
+    assert cells[-1] == "reference"                                        # Table 2 is paired: LaDA's row
     import sqlite3
     with sqlite3.connect(tmp_path / "mlflow.db") as db:
         names = sorted(n for (n,) in db.execute("select name from runs"))
