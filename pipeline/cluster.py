@@ -210,12 +210,12 @@ def eval_episodes(checkpoint: str, benchmark: str, variant: str, out: str, suite
     run ``eval_<benchmark>@<variant>`` with the summary's numbers. Returns the summary, which adds
     ``engine``: the engine, the address, and the shards and episodes each worker ran.
     """
-    from lada.policy import load_policy
+    from lada.policy import checkpoint_inputs, load_policy
     from lada.sim.base import get_suite
     from lada.sim.rollout import KEY, policy_identity, summarize, write_records
     from pipeline import outputs
     from pipeline.params import load_params
-    from pipeline.stages.evaluate import provenance
+    from pipeline.stages.evaluate import provenance, train_seed
 
     logger = _logger()
     root = Path(project_dir).resolve()
@@ -251,6 +251,7 @@ def eval_episodes(checkpoint: str, benchmark: str, variant: str, out: str, suite
             ran[where]["episodes"] += len(res["records"])
         result = {"benchmark": benchmark, "variant": variant, "checkpoint": str(checkpoint), **provenance(params),
                   "suites": chosen, "tasks": task_ids, "trials_per_task": n_trials,
+                  "policy_inputs": list(checkpoint_inputs(ck)), "train_seed": train_seed(ck),
                   **summarize(records, protocol=per_suite_protocol),
                   "engine": {"engine": engine, "address": address, "shards": len(shards), "ran_on": list(ran.values())}}
         outputs.write_metrics(out_dir / "summary.json", result)

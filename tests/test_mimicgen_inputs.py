@@ -78,6 +78,8 @@ def test_checkpoint_metadata_without_reading_the_weights(tmp_path):
     assert mapped["config"] == full["config"] and mapped["kind"] == full["kind"] == "finetune"
     assert all(torch.equal(full["model"][k], mapped["model"][k]) for k in full["model"])
     assert checkpoint_inputs(path) == ("image",)
+    from pipeline.stages.evaluate import train_seed   # the evaluation summary's train_seed (issue 43)
+    assert train_seed(path) == full["config"]["seed"] and isinstance(train_seed(path), int)
     bad = tmp_path / "bad.pt"
     bad.write_bytes(Path(path).read_bytes()[:1000])        # truncated: refused, named
     with pytest.raises(C.CheckpointError, match="bad.pt"):

@@ -75,6 +75,14 @@ def provenance(params: dict[str, Any]) -> dict[str, Any]:
             "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
 
 
+def train_seed(checkpoint: Path) -> int | None:
+    """The seed the evaluated model was trained with (its checkpoint's config; None if it has
+    none): what a seed-aware interval groups a row's episodes by (lada.stats.seed_bootstrap)."""
+    from lada.train import checkpoint as C
+    seed = C.load(checkpoint, mmap=True)["config"].get("seed")
+    return None if seed is None else int(seed)
+
+
 def _fail(msg: str) -> None:
     """A bad argument or input: one line on stderr, exit 2, nothing written."""
     typer.echo(f"lada eval: {' '.join(str(msg).split())}", err=True)
@@ -290,6 +298,7 @@ def eval(  # noqa: A001 -- the stage is called `lada eval`
                   # what the policy read besides the instruction (the tables' notes name it)
                   "policy_inputs": list(served.get("inputs") or ("image",)) if served is not None
                   else list(checkpoint_inputs(checkpoint)),
+                  "train_seed": None if served is not None else train_seed(checkpoint),
                   **provenance(params), "suites": chosen, "tasks": task_ids,
                   "trials_per_task": n_trials, "perturb": list(perturbations), **summary}
         # summary.json and the DVC metrics file are one record: both name the host they ran on.
