@@ -83,6 +83,7 @@ stages:
       deps:
         - data/frames/${key}
         - lada/data/features.py
+        - lada/inference.py
         - lada/data/frames.py
         - lada/data/schema.py
         - lada/model.py
@@ -110,6 +111,7 @@ stages:
         - lada/train
         - lada/variants.py
         - lada/data/features.py
+        - lada/inference.py
         - lada/hashing.py
         - lada/fileio.py
         - lada/model.py
@@ -150,6 +152,7 @@ stages:
         - lada/train
         - lada/variants.py
         - lada/data/features.py
+        - lada/inference.py
         - lada/hashing.py
         - lada/fileio.py
         - lada/model.py
@@ -191,15 +194,16 @@ stages:
             cache: false
             x: step
 
-  finetune_study:                          # the studies' fine-tunes: one process per variant runs all seven
+  finetune_study:                          # the multi-task study's fine-tunes: one process per variant runs all three
     matrix:                                # (one MLflow run each, finetune@<variant>-<benchmark>), so the
       variant: ${study_variants}           # short runs do not each pay a process and MLflow start-up.
     # A matrix of one axis: the stage names of a foreach over study_variants (finetune_study@<variant>),
     # with ${item.variant} as in finetune, whose deps list it shares. DVC cannot expand a params list
-    # into several entries of one stage's outs, so the seven fine-tunes are listed below.
+    # into several entries of one stage's outs, so the three fine-tunes are listed below. The
+    # generalization study's fine-tunes train at Table 1's budget: stages of their own (finetune_runs).
     cmd: >-
       lada finetune --variant ${item.variant} --resume-auto
-      --benchmark goal_r0,goal_r20,goal_r50,goal_r100,single_Stack,single_StackThree,single_Threading
+      --benchmark single_Stack,single_StackThree,single_Threading
     deps: *finetune_deps
     params:
       - seed
@@ -217,22 +221,10 @@ stages:
       - finetune.freeze
       - finetune.inputs
       - finetune.feature_root
-      - finetune.benchmarks.goal_r0
-      - finetune.benchmarks.goal_r20
-      - finetune.benchmarks.goal_r50
-      - finetune.benchmarks.goal_r100
       - finetune.benchmarks.single_Stack
       - finetune.benchmarks.single_StackThree
       - finetune.benchmarks.single_Threading
     outs:
-      - models/finetune/${item.variant}-goal_r0:
-          persist: true
-      - models/finetune/${item.variant}-goal_r20:
-          persist: true
-      - models/finetune/${item.variant}-goal_r50:
-          persist: true
-      - models/finetune/${item.variant}-goal_r100:
-          persist: true
       - models/finetune/${item.variant}-single_Stack:
           persist: true
       - models/finetune/${item.variant}-single_StackThree:
@@ -240,14 +232,6 @@ stages:
       - models/finetune/${item.variant}-single_Threading:
           persist: true
     metrics:
-      - reports/metrics/finetune@${item.variant}-goal_r0.json:
-          cache: false
-      - reports/metrics/finetune@${item.variant}-goal_r20.json:
-          cache: false
-      - reports/metrics/finetune@${item.variant}-goal_r50.json:
-          cache: false
-      - reports/metrics/finetune@${item.variant}-goal_r100.json:
-          cache: false
       - reports/metrics/finetune@${item.variant}-single_Stack.json:
           cache: false
       - reports/metrics/finetune@${item.variant}-single_StackThree.json:
@@ -255,18 +239,6 @@ stages:
       - reports/metrics/finetune@${item.variant}-single_Threading.json:
           cache: false
     plots:
-      - reports/curves/finetune@${item.variant}-goal_r0.csv:
-          cache: false
-          x: step
-      - reports/curves/finetune@${item.variant}-goal_r20.csv:
-          cache: false
-          x: step
-      - reports/curves/finetune@${item.variant}-goal_r50.csv:
-          cache: false
-          x: step
-      - reports/curves/finetune@${item.variant}-goal_r100.csv:
-          cache: false
-          x: step
       - reports/curves/finetune@${item.variant}-single_Stack.csv:
           cache: false
           x: step
@@ -289,6 +261,7 @@ stages:
         - models/finetune/${item}-${benchmark}
         - lada/sim
         - lada/policy.py
+        - lada/inference.py
         - lada/hashing.py
         - lada/fileio.py
         - lada/stats.py
@@ -329,12 +302,14 @@ stages:
     do:
       cmd: lada eval_generalization --variant ${item} --out data/eval/generalization
       deps:
-        - models/finetune/${item}-goal_r0
+        - models/finetune/${item}-goal_r0        # the bars of params generalization.models
         - models/finetune/${item}-goal_r20
         - models/finetune/${item}-goal_r50
-        - models/finetune/${item}-goal_r100
+        - models/finetune/${item}-libero         # Table 1's model: the 100 % bar (the paper profile's control)
+        - models/finetune/${item}-goal_counterpart
         - lada/sim
         - lada/policy.py
+        - lada/inference.py
         - lada/hashing.py
         - lada/fileio.py
         - lada/stats.py
@@ -376,6 +351,7 @@ stages:
         - reports/metrics/eval_mimicgen@${item}.json
         - lada/sim
         - lada/policy.py
+        - lada/inference.py
         - lada/hashing.py
         - lada/fileio.py
         - lada/stats.py
@@ -436,6 +412,7 @@ stages:
         - reports/metrics/experts_robustness.json
         - lada/sim
         - lada/policy.py
+        - lada/inference.py
         - lada/hashing.py
         - lada/fileio.py
         - lada/stats.py
@@ -477,6 +454,7 @@ stages:
         - models/finetune/${item}-twin
         - lada/sim
         - lada/policy.py
+        - lada/inference.py
         - lada/hashing.py
         - lada/fileio.py
         - lada/stats.py
@@ -521,6 +499,7 @@ stages:
       - lada/obs_inputs.py
       - lada/towers.py
       - lada/data/features.py
+      - lada/inference.py
       - lada/policy.py
       - lada/hashing.py
       - lada/fileio.py
@@ -552,6 +531,7 @@ stages:
       - reports/curves
       - lada/report.py
       - lada/report_robustness.py
+      - lada/report_generalization.py
       - lada/variants.py
       - lada/soft_labels.py
       - lada/baselines/clip_rt.py

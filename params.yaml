@@ -152,7 +152,7 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
     libero:                      # multi-task over Table 1's twelve LIBERO tasks (three a suite)
       chunk: 8
       steps: 8000                # twelve tasks in one model, on cached features (~20 ms a step). The tiny
-      sources:                   # towers' four-task model took 5000 steps end to end (58/80 and 55/80 over
+      sources: &table1_sources   # towers' four-task model took 5000 steps end to end (58/80 and 55/80 over
                                  # seeds 0 and 1; docs/measurements.md)
         libero_spatial: data/labelled/libero_spatial
         libero_object: data/labelled/libero_object
@@ -177,37 +177,41 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
         Threading_D0: data/labelled/Threading_D0
         ThreePieceAssembly_D0: data/labelled/ThreePieceAssembly_D0
         ThreePieceAssembly_D1: data/labelled/ThreePieceAssembly_D1
-    # generalization study: LIBERO-Goal with the held-out instructions kept at r% of their demos.
-    # generalization.ratios picks the ones evaluated; this profile evaluates 0 and 100, so 20 and 50
-    # are trained short only to keep the DAG's shape (the paper profile evaluates all four)
+    # generalization study (paper §4.3), read as written: the held-out instructions (generalization.
+    # cross_task, .similar_task) are never trained on, and the training-data ratio r scales the
+    # episodes of LIBERO-Goal's training tasks (1, 4, 9: the similar-task instruction's relatives
+    # "put the bowl on top of the cabinet" and "put the wine bottle on the rack", and "put the bowl on
+    # the stove") inside Table 1's recipe: its four suites' sources, its 8000 steps. r100 is Table 1's
+    # own model (benchmark libero); goal_counterpart trains the held-out instructions' own demonstrations
+    # in too: the bar that says whether a policy can do the task at all
     goal_r0:
       chunk: 8
-      steps: 600
-      sources: {libero_goal: data/labelled/libero_goal}
+      steps: 8000
+      sources: *table1_sources
+      source_ratio: {libero_goal: 0.0}   # libero_goal's other instructions (its training tasks) at r
       task_ratio:
         "push the plate to the front of the stove": 0.0
         "put the wine bottle on top of the cabinet": 0.0
     goal_r20:
       chunk: 8
-      steps: 20
-      sources: {libero_goal: data/labelled/libero_goal}
+      steps: 8000
+      sources: *table1_sources
+      source_ratio: {libero_goal: 0.2}   # libero_goal's other instructions (its training tasks) at r
       task_ratio:
-        "push the plate to the front of the stove": 0.2
-        "put the wine bottle on top of the cabinet": 0.2
+        "push the plate to the front of the stove": 0.0
+        "put the wine bottle on top of the cabinet": 0.0
     goal_r50:
       chunk: 8
-      steps: 20
-      sources: {libero_goal: data/labelled/libero_goal}
+      steps: 8000
+      sources: *table1_sources
+      source_ratio: {libero_goal: 0.5}   # libero_goal's other instructions (its training tasks) at r
       task_ratio:
-        "push the plate to the front of the stove": 0.5
-        "put the wine bottle on top of the cabinet": 0.5
-    goal_r100:
+        "push the plate to the front of the stove": 0.0
+        "put the wine bottle on top of the cabinet": 0.0
+    goal_counterpart:            # Table 1's recipe with the held-out instructions' demonstrations in
       chunk: 8
-      steps: 600
-      sources: {libero_goal: data/labelled/libero_goal}
-      task_ratio:
-        "push the plate to the front of the stove": 1.0
-        "put the wine bottle on top of the cabinet": 1.0
+      steps: 8000
+      sources: *table1_sources
     # multi-task study: single-task fine-tunes (the multi-task model is `mimicgen` above)
     single_Stack: {chunk: 4, inputs: [image, wrist_image, state], steps: 6000, heldout_fraction: 0.1,
                    sources: {Stack_D0: data/labelled/Stack_D0}}   # 2000 steps: 0/6, 6000: 2/20 (issue 40)
@@ -234,7 +238,7 @@ eval:                            # protocols of DESIGN.md; fewer tasks and trial
     videos_per_task: 1
   mimicgen:
     suites: [Stack_D0, StackThree_D0, Threading_D0]   # the multi-task study's three (paper: all nine)
-    trials: 7                    # saved init states per variant: 21 episodes a model (paper: 50 each)
+    trials: 20                   # saved init states per variant: 20 episodes a cell, 60 a model (paper: 50)
     workers: 1
     envs_per_worker: 1           # as eval.libero
     envs_per_worker_by_variant: {clip_rt: 4}
@@ -244,7 +248,13 @@ generalization:                  # LIBERO-Goal (paper §4.3); the held-out instr
   suite: libero_goal
   cross_task: ["push the plate to the front of the stove"]
   similar_task: ["put the wine bottle on top of the cabinet"]
-  ratios: [0, 100]               # the ratios evaluated (paper: 0, 20, 50, 100)
+  # "ratio", read as written: the held-out instructions are never trained on, and r % of the other
+  # LIBERO-Goal tasks' training episodes are kept (finetune.benchmarks.goal_r<r>), in Table 1's recipe
+  reading: held-out instructions never trained; ratio = share of the other LIBERO-Goal tasks' episodes kept
+  ratios: [0, 20, 50, 100]       # the paper's four, each its own fine-tune at Table 1's budget
+  models: {r0: goal_r0, r20: goal_r20, r50: goal_r50, r100: libero, control: goal_counterpart}
+                                 # bar -> the fine-tune (models/finetune/<variant>-<benchmark>) it rolls
+                                 # out; r100 is Table 1's model itself (its held-out instructions at 0)
   trials: 20                     # init states per held-out instruction: 20 episodes a bar
 
 robustness:                      # eval_robustness@<variant> (docs/robustness.md): Table 1's model on
@@ -285,6 +295,14 @@ finetune_runs:                   # finetune@<variant>-<benchmark>: every variant
   lada-mimicgen: {variant: lada, benchmark: mimicgen}
   no_scl-mimicgen: {variant: no_scl, benchmark: mimicgen}
   clip_rt-mimicgen: {variant: clip_rt, benchmark: mimicgen}
+  lada-goal_r0: {variant: lada, benchmark: goal_r0}         # the generalization study's fine-tunes: every
+  lada-goal_r20: {variant: lada, benchmark: goal_r20}       # study_variants entry, each bar of
+  lada-goal_r50: {variant: lada, benchmark: goal_r50}       # generalization.models but Table 1's own
+  lada-goal_counterpart: {variant: lada, benchmark: goal_counterpart}
+  clip_rt-goal_r0: {variant: clip_rt, benchmark: goal_r0}
+  clip_rt-goal_r20: {variant: clip_rt, benchmark: goal_r20}
+  clip_rt-goal_r50: {variant: clip_rt, benchmark: goal_r50}
+  clip_rt-goal_counterpart: {variant: clip_rt, benchmark: goal_counterpart}
 study_variants: [lada, clip_rt]  # compared in the generalization and multi-task studies
 twin_variants: []                # eval_twin@<v>: none here (see twin above); params/twin.yaml and the
                                  # paper profile: [lada], as the paper's robot ran LaDA alone

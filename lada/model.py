@@ -253,7 +253,14 @@ class LadaModel(nn.Module):
         if self.towers is None:
             return {}
         parts = {"image": self.clip.visual.trunk, "text": self.clip.text.transformer}
-        return {k: m for k, m in parts.items() if not any(p.requires_grad for p in m.parameters())}
+        # each trunk's parameter list, kept while the trunk is the same module: walking both towers'
+        # modules cost ~0.6 ms against 0.03 (python benchmarks/inference.py), and every training
+        # step asks at least twice (embed_texts, train)
+        memo = self.__dict__.setdefault("_trunk_params", {})
+        for k, m in parts.items():
+            if k not in memo or memo[k][0] is not m:
+                memo[k] = (m, tuple(m.parameters()))
+        return {k: m for k, m in parts.items() if not any(p.requires_grad for p in memo[k][1])}
 
     def tower_info(self) -> dict[str, Any]:
         """What a checkpoint records of the towers: model name, start weights and their sha256."""

@@ -53,6 +53,10 @@ def build_model(path: str | Path, device: str) -> tuple[Any, dict[str, Any], flo
     model = LadaModel(mcfg, PrimitiveSpec.from_params(ck["primitive_spec"]), weights_follow=True)
     model.load_state_dict(ck["model"])
     model.to(device).eval()
+    # the frozen image trunk as the graph the feature cache was computed with (lada.inference):
+    # a query's frame costs 9 ms there instead of 14 ms
+    from lada.inference import optimize_trunk
+    optimize_trunk(model)
     aug = cfg.get("augment", {})
     crop = float(aug.get("crop_scale", 1.0)) if aug.get("enabled", False) else 1.0
     return model, ck, crop

@@ -356,33 +356,6 @@ def _bars(ax: Any, groups: Sequence[str], series: Mapping[str, Sequence[Rate | N
                       fontsize=7)
 
 
-def plot_generalization(metrics: Sequence[Mapping[str, Any]], path: str | os.PathLike[str],
-                        variants: Sequence[str] = (BASELINE_VARIANT, REFERENCE_VARIANT)) -> Path:
-    """LIBERO-Goal cross-task and similar-task success per training-data ratio, measured, with the
-    paper's stated cross-task numbers drawn as dashed lines (reported)."""
-    found = _by_variant(metrics, "generalization")
-    groups = [f"{r}%" for r in R.GENERALIZATION_RATIOS] + ["avg"]
-    fig, axes = _figure(2)
-    for ax, setting, title in zip(axes, ("cross_task", "similar_task"), ("cross-task", "similar-task")):
-        series = {}
-        for v in variants:
-            blocks = (found.get(v) or {}).get("settings", {}).get(setting, {})
-            rates = [rate_from_block(blocks.get(str(r)), f"generalization {v} {setting} {r}%") for r in R.GENERALIZATION_RATIOS]
-            series[f"{V.label(v)} (measured)"] = rates + [pooled(rates)]
-        _bars(ax, groups, series)
-        if all(r is None for rates in series.values() for r in rates):
-            ax.text(0.5, 0.5, f"{DASH} not measured", transform=ax.transAxes, ha="center", fontsize=10)
-        if setting == "cross_task":
-            for v, val in R.GENERALIZATION["cross_task_push"].items():
-                ax.axhline(val, ls="--", lw=1, color="k" if v == REFERENCE_VARIANT else "grey",
-                           label=f"{V.label(v)} reported: {val:g}% (push, avg over ratios)")
-        ax.set_title(f"LIBERO-Goal {title}")
-        ax.legend(fontsize=7, loc="upper left")
-    if not found:
-        fig.suptitle(f"{DASH} no generalization measurement yet", fontsize=9)
-    return _save(fig, path)
-
-
 def plot_mimicgen_multitask(metrics: Sequence[Mapping[str, Any]], path: str | os.PathLike[str],
                             variants: Sequence[str] = (BASELINE_VARIANT, REFERENCE_VARIANT)) -> Path:
     """Single- vs multi-task success on Stack, StackThree, Threading (the paper states no numbers)."""

@@ -108,18 +108,33 @@ finetune:
         +libero_10_no_noops: data/labelled/libero_10_no_noops
     mimicgen: {~steps: }
     twin: {~steps: }
+    # the generalization study on the full suites: ratio r scales all eight LIBERO-Goal training tasks
+    # libero (every task, held-out instructions included) is its control bar, goal_counterpart (Table
+    # 1's recipe without the two held-out instructions) its 100 % bar
     goal_r0:
       ~steps:
-      sources: {~libero_goal: , +libero_goal_no_noops: data/labelled/libero_goal_no_noops}
+      sources: &paper_sources
+        ~libero_spatial:
+        ~libero_object:
+        ~libero_goal:
+        ~libero_10:
+        +libero_spatial_no_noops: data/labelled/libero_spatial_no_noops
+        +libero_object_no_noops: data/labelled/libero_object_no_noops
+        +libero_goal_no_noops: data/labelled/libero_goal_no_noops
+        +libero_10_no_noops: data/labelled/libero_10_no_noops
+      source_ratio: {~libero_goal: , +libero_goal_no_noops: 0.0}   # all eight training tasks at r
     goal_r20:
       ~steps:
-      sources: {~libero_goal: , +libero_goal_no_noops: data/labelled/libero_goal_no_noops}
+      sources: *paper_sources
+      source_ratio: {~libero_goal: , +libero_goal_no_noops: 0.2}   # all eight training tasks at r
     goal_r50:
       ~steps:
-      sources: {~libero_goal: , +libero_goal_no_noops: data/labelled/libero_goal_no_noops}
-    goal_r100:
+      sources: *paper_sources
+      source_ratio: {~libero_goal: , +libero_goal_no_noops: 0.5}   # all eight training tasks at r
+    goal_counterpart:            # Table 1's recipe without the two held-out instructions
       ~steps:
-      sources: {~libero_goal: , +libero_goal_no_noops: data/labelled/libero_goal_no_noops}
+      sources: *paper_sources
+      +exclude_instructions: ["push the plate to the front of the stove", "put the wine bottle on top of the cabinet"]
     single_Stack: {~steps: , ~heldout_fraction: }          # finetune.steps and finetune.heldout_fraction
     single_StackThree: {~steps: , ~heldout_fraction: }
     single_Threading: {~steps: , ~heldout_fraction: }
@@ -140,7 +155,7 @@ eval:                            # the paper's protocol: every task, 50 trials e
     workers: 16
     videos_per_task: 2
 generalization:
-  ratios: [0, 20, 50, 100]       # every ratio evaluated
+  models: {r100: goal_counterpart, control: libero}   # the paper's Table 1 model trains every task
   trials: 50
 robustness:                      # every LIBERO-PRO perturbation and two visual families, 50 init states a task
   trials: 50

@@ -60,10 +60,13 @@ finetune:
       steps: 20
       sources: {~Coffee_D0: , ~Coffee_D1: , ~Stack_D1: , ~StackThree_D0: , ~StackThree_D1: , ~Threading_D0: ,
                 ~ThreePieceAssembly_D0: , ~ThreePieceAssembly_D1: }
-    goal_r0: {steps: 10}
-    goal_r20: {steps: 10}
-    goal_r50: {steps: 10}
-    goal_r100: {steps: 10}
+    # the study's fine-tunes on LIBERO-Goal alone, as libero here; r0 would then have no data at all,
+    # so one training task stays in (the smoke profile exercises the stages, it measures nothing)
+    goal_r0: {steps: 10, sources: {~libero_spatial: , ~libero_object: , ~libero_10: },
+              source_ratio: {libero_goal: 1.0}}
+    goal_r20: {steps: 10, sources: {~libero_spatial: , ~libero_object: , ~libero_10: }}
+    goal_r50: {steps: 10, sources: {~libero_spatial: , ~libero_object: , ~libero_10: }}
+    goal_counterpart: {steps: 10, sources: {~libero_spatial: , ~libero_object: , ~libero_10: }}
     single_Stack: {steps: 10, heldout_fraction: 0.3}
     # the study stage trains all three single-task models; at this scale the multi-task study
     # evaluates Stack alone, and these two train on Stack_D0, which is all the MimicGen data here
@@ -89,6 +92,7 @@ multitask:
 variants: [lada, clip_rt]        # the method and the baseline on LIBERO (Table 3's ablation rows: not measured)
 mimicgen_variants: [lada]        # Table 2 and the multi-task study's multi-task model: LaDA's
 finetune_runs: {~no_scl-libero: , ~no_aw-libero: , ~no_scl-mimicgen: , ~clip_rt-mimicgen: ,
-                +lada-twin: {variant: lada, benchmark: twin}}
+                +lada-twin: {variant: lada, benchmark: twin},
+                ~clip_rt-goal_r0: , ~clip_rt-goal_r20: , ~clip_rt-goal_r50: , ~clip_rt-goal_counterpart: }
 twin_variants: [lada]            # every kind of stage runs here, the twin's too (params/twin.yaml)
 study_variants: [lada]           # the two studies' stages for LaDA (their CLIP-RT* bars: not measured)

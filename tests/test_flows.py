@@ -235,10 +235,13 @@ def test_real_dvc_yaml_defines_every_stage_of_the_default_ablation_sweep():
     features = {f"features@{d}" for d in params["datasets"]}     # the trunk's feature cache
     assert upstream(stages, "finetune@clip_rt-mimicgen") == {"pretrain@clip_rt", "label"} | features
     assert "finetune@no_aw-mimicgen" not in stages and "eval_mimicgen@no_aw" not in stages    # LIBERO-only ablation
-    # one study stage per variant writes its seven fine-tunes, which the study evaluations read
-    assert len([o for o in stages["finetune_study@lada"].outs if o.path.startswith("models/finetune/lada-")]) == 7
+    # one study stage per variant writes the multi-task study's three single-task fine-tunes
+    assert len([o for o in stages["finetune_study@lada"].outs if o.path.startswith("models/finetune/lada-")]) == 3
     assert upstream(stages, "finetune_study@lada") == {"pretrain@lada", "label"} | features
-    assert upstream(stages, "eval_generalization@lada") == {"finetune_study@lada"}
+    # the generalization bars: each ratio's fine-tune at Table 1's budget, Table 1's model, the control
+    bars = {f"finetune@lada-{b}" for b in params["generalization"]["models"].values()}
+    assert upstream(stages, "eval_generalization@lada") == bars
+    assert "finetune@lada-libero" in bars and len(bars) == 5
     assert upstream(stages, "mimicgen_multitask@clip_rt") == {"finetune_study@clip_rt", "eval_mimicgen@clip_rt"}
     # naming a variant the DAG does not evaluate on MimicGen plans a stage that does not exist: the flow refuses it
     assert "eval_mimicgen@no_aw" in stage_names(["no_aw"], ["mimicgen"]) and "eval_mimicgen@no_aw" not in stages
@@ -249,7 +252,8 @@ def test_every_profile_fine_tunes_exactly_the_pairs_it_evaluates(overlay):
     """finetune@<v>-<b> (a foreach over params finetune_runs: a matrix of variants x benchmarks would
     add pairs no evaluation reads, e.g. no_aw on MimicGen) exists exactly for the pairs the eval
     stages read: every variant on LIBERO (eval_libero over `variants`), `mimicgen_variants` on
-    MimicGen, `twin_variants` on the real-robot twin (eval_twin). And the ablations flow's default plan under the profile is stages of dvc.yaml as DVC
+    MimicGen, `twin_variants` on the real-robot twin (eval_twin), `study_variants` on each bar of
+    the generalization study (eval_generalization over params generalization.models). And the ablations flow's default plan under the profile is stages of dvc.yaml as DVC
     resolves it with the profile's params."""
     from pipeline.flows import stage_names
     from pipeline.params import load_params
@@ -258,7 +262,8 @@ def test_every_profile_fine_tunes_exactly_the_pairs_it_evaluates(overlay):
     p = load_params(root / "params.yaml", overlay=root / overlay if overlay else None)
     stages = load_stages(root / "dvc.yaml", p)
     want = ({f"finetune@{v}-libero" for v in p["variants"]} | {f"finetune@{v}-mimicgen" for v in p["mimicgen_variants"]}
-            | {f"finetune@{v}-twin" for v in p["twin_variants"]})
+            | {f"finetune@{v}-twin" for v in p["twin_variants"]}
+            | {f"finetune@{v}-{b}" for v in p["study_variants"] for b in p["generalization"]["models"].values()})
     assert {n for n in stages if n.startswith("finetune@")} == want
     assert all(k == f"{r['variant']}-{r['benchmark']}" for k, r in p["finetune_runs"].items())
     assert set(p["mimicgen_variants"]) <= set(p["variants"]) and set(p["study_variants"]) <= set(p["mimicgen_variants"])

@@ -209,3 +209,30 @@ def test_decode_resize_gives_pils_pixels_for_every_format(mode, fmt):
         np.testing.assert_array_equal(got.numpy(), expected)
     with pytest.raises(Exception):
         decode_resize(b"\xff\xd8 not a jpeg", 64)
+
+
+def test_source_ratio_scales_a_sources_other_instructions_and_exclusions_drop_theirs(sources):
+    """The generalization study's data ratio (FinetuneConfig.source_ratio): each instruction of the
+    named source that task_ratio does not name keeps round(r * n) of its episodes; task_ratio's own
+    entries and exclude_instructions (ratio 0) win over it."""
+    from lada.train.config import FinetuneConfig
+    from lada.train.distributed import DistInfo
+    from lada.train.finetuning import build_datasets
+    t = frame_table(sources["a"])
+    instrs = sorted(t["instruction"].unique().to_list())
+    eps = {i: t.filter(pl.col("instruction") == i)["episode_id"].n_unique() for i in instrs}
+    assert len(instrs) >= 2
+
+    def dropped(**kw) -> dict[str, int]:
+        cfg = FinetuneConfig(sources={"a": sources["a"]}, heldout_fraction=0.0, steps=1, **kw)
+        train, _ = build_datasets(cfg, 8, DistInfo(rank=0, world_size=1, local_rank=0, device="cpu"))
+        firsts = t.filter(pl.col("step") == 0)
+        return {i: int(firsts.filter((pl.col("instruction") == i) & pl.col("episode_id").is_in(list(train.dropped))).height)
+                for i in instrs}
+
+    assert dropped(source_ratio={"a": 0.5}) == {i: n - round(0.5 * n) for i, n in eps.items()}
+    assert dropped(source_ratio={"a": 0.0}, task_ratio={instrs[0]: 1.0}) == {instrs[0]: 0, **{i: eps[i] for i in instrs[1:]}}
+    got = dropped(source_ratio={"a": 1.0}, exclude_instructions=[instrs[1]])
+    assert got[instrs[1]] == eps[instrs[1]] and got[instrs[0]] == 0
+    with pytest.raises(ValueError, match="source_ratio must map names of sources"):
+        FinetuneConfig(sources={"a": sources["a"]}, source_ratio={"b": 0.5})

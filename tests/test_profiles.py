@@ -174,8 +174,13 @@ def test_the_paper_profile_is_the_paper_scale():
         assert "steps" not in b, name                                  # every benchmark: finetune.steps
         assert all(s.endswith("_no_noops") for s in b["sources"] if s.startswith("libero")), name
     assert "task_ratio" not in p["finetune"]["benchmarks"]["libero"]
-    assert p["finetune"]["benchmarks"]["goal_r20"]["task_ratio"] == \
-        P.read_yaml(ROOT / "params.yaml")["finetune"]["benchmarks"]["goal_r20"]["task_ratio"]
+    # the generalization study: the held-out instructions at 0 as in the default, all of LIBERO-Goal's
+    # other tasks at the ratio, and Table 1's recipe without the held-out pair as the 100 % bar
+    b = p["finetune"]["benchmarks"]
+    assert b["goal_r20"]["task_ratio"] == P.read_yaml(ROOT / "params.yaml")["finetune"]["benchmarks"]["goal_r20"]["task_ratio"]
+    assert b["goal_r20"]["source_ratio"] == {"libero_goal_no_noops": 0.2}
+    assert b["goal_counterpart"]["exclude_instructions"] == p["generalization"]["cross_task"] + p["generalization"]["similar_task"]
+    assert p["generalization"]["models"]["r100"] == "goal_counterpart" and p["generalization"]["models"]["control"] == "libero"
     assert p["eval"]["libero"]["tasks"] is None and "tasks" in p["eval"]["libero"]        # null: every task
     assert p["eval"]["libero"]["trials"] == p["eval"]["mimicgen"]["trials"] == p["generalization"]["trials"] == 50
     assert "envs_per_worker" not in p["eval"]["libero"] and len(p["eval"]["mimicgen"]["suites"]) == 9
@@ -264,7 +269,12 @@ def _check_profile(p: dict) -> None:
             assert d["source"].split("/")[2] in p["demos"]["corpora"], name
     assert set(p["embeddings"]["datasets"]) <= set(p["pretrain"]["sources"])
     assert set(p["multitask"]["tasks"].values()) <= set(p["eval"]["mimicgen"]["suites"])
-    assert {f"goal_r{r}" for r in p["generalization"]["ratios"]} <= set(p["finetune"]["benchmarks"])
+    bars = p["generalization"]["models"]
+    assert {f"r{r}" for r in p["generalization"]["ratios"]} <= set(bars)
+    assert set(bars.values()) <= set(p["finetune"]["benchmarks"])
+    # every bar's model is trained for each variant the study compares (finetune_runs)
+    assert {(v, b) for v in p["study_variants"] for b in bars.values()} <= {
+        (r["variant"], r["benchmark"]) for r in p["finetune_runs"].values()}
     assert set(p["study_variants"]) <= set(p["mimicgen_variants"]) <= set(p["variants"])
 
 

@@ -164,8 +164,9 @@ def test_figures_and_curves(tmp_path):
            "settings": {"cross_task": {str(r): _block(i, 10) for i, r in enumerate(R.GENERALIZATION_RATIOS)}}}
     mt = {"benchmark": "mimicgen_multitask", "variant": "clip_rt",
           "modes": {"single": {"Stack": _block(3, 5)}, "multi": {"Stack": _block(4, 5), "Threading": _block(0, 5)}}}
-    for p in (Rp.plot_generalization([gen], tmp_path / "g.png"), Rp.plot_mimicgen_multitask([mt], tmp_path / "m.png"),
-              Rp.plot_generalization([], tmp_path / "empty.png")):
+    from lada.report_generalization import plot_generalization
+    for p in (plot_generalization([gen], tmp_path / "g.png"), Rp.plot_mimicgen_multitask([mt], tmp_path / "m.png"),
+              plot_generalization([], tmp_path / "empty.png")):
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     (tmp_path / "c.csv").write_text("step,loss,w_il\n0,1.5,0.5\n10,1.0,\n20,0.5,0.25\n")
     c = Rp.read_curve(tmp_path / "c.csv")
@@ -200,7 +201,7 @@ def test_lada_tables_cli_writes_every_output_and_logs_them(tmp_path, monkeypatch
     assert r.exit_code == 0, r.output + repr(r.exception)
     for rel in ["tables/libero.md", "tables/libero.tex", "tables/mimicgen.md", "tables/mimicgen.tex",
                 "tables/ablation.md", "tables/ablation.tex", "tables/robustness.md", "tables/robustness.tex",
-                "figures/generalization.png",
+                "tables/generalization.md", "figures/generalization.png",
                 "figures/mimicgen_multitask.png", "figures/curves_pretrain.png"]:
         assert (tmp_path / "reports" / rel).stat().st_size > 0, rel
     md = (tmp_path / "reports/tables/libero.md").read_text()
@@ -210,7 +211,7 @@ def test_lada_tables_cli_writes_every_output_and_logs_them(tmp_path, monkeypatch
         (run_id, name), = db.execute("select run_uuid, name from runs").fetchall()
     assert name == "tables"
     arts = sorted(p.name for p in (tmp_path / "mlartifacts").glob(f"{run_id}/artifacts/*/*"))
-    assert "libero.tex" in arts and "robustness.md" in arts and "generalization.png" in arts and len(arts) == 11
+    assert "libero.tex" in arts and "robustness.md" in arts and "generalization.png" in arts and "generalization.md" in arts and len(arts) == 12
 
 
 @pytest.mark.slow
@@ -357,3 +358,35 @@ def test_the_readme_results_are_the_committed_tables():
     r = subprocess.run([sys.executable, str(root / "scripts" / "readme_results.py"), "--check"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def _study_block(outcomes: list[int]) -> dict:
+    eps = {f"libero_goal/5/{i}": o for i, o in enumerate(outcomes)}
+    return {"episodes": len(eps), "successes": sum(outcomes), "success_rate": sum(outcomes) / len(eps),
+            "outcomes": eps}
+
+
+def test_generalization_table_pairs_the_variants_bar_by_bar(tmp_path):
+    from lada.report_generalization import generalization_markdown, write_generalization
+    ratios = [str(r) for r in R.GENERALIZATION_RATIOS]
+    # LaDA succeeds on the first r // 10 of 20 episodes at ratio r, and on 15 in the control bar;
+    # CLIP-RT* on none, so LaDA - CLIP-RT* over the ratios is (0 + 2 + 5 + 10) / 80 = +21.25 pp
+    lada = {r: _study_block([1] * (int(r) // 10) + [0] * (20 - int(r) // 10)) for r in ratios}
+    lada["control"] = _study_block([1] * 15 + [0] * 5)
+    clip = {r: _study_block([0] * 20) for r in ratios}
+    common = {"benchmark": "generalization", "reading": "held-out instructions never trained",
+              "models": {"0": "goal_r0", "100": "libero", "control": "goal_counterpart"},
+              "instructions": {"cross_task": ["push the plate to the front of the stove"]}}
+    metrics = [dict(common, variant="lada", settings={"cross_task": lada}),
+               dict(common, variant="clip_rt", settings={"cross_task": clip})]
+    md = generalization_markdown(metrics)
+    assert "Ratio, as implemented: held-out instructions never trained." in md
+    assert "100 → `libero`" in md and "never trained on: “push the plate to the front of the stove”" in md
+    row = next(line for line in md.splitlines() if line.startswith("| cross-task | avg over ratios |"))
+    assert "17/80 = 21.2 %" in row and "0/80 = 0.0 %" in row and "+21.2 [" in row and "(n=80)" in row
+    assert "| cross-task | control | 15/20 = 75.0 %" in md
+    assert "| similar-task | 0 % | — | — | — |" in md          # not measured: dashes, not zeros
+    assert "Reported" in md and "12.3 %" in md
+    table, fig = write_generalization(metrics, tmp_path)
+    assert table == tmp_path / "tables" / "generalization.md" and table.read_text() == md
+    assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

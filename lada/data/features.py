@@ -51,7 +51,7 @@ def model_signature(model: Any) -> dict[str, Any]:
             "image_pool": model.cfg.image_pool, "feature_dim": int(model.trunk_feature_dim)}
 
 
-def compute_features(frames_dir: str | Path, model: Any, out_dir: str | Path, batch_size: int = 64,
+def compute_features(frames_dir: str | Path, model: Any, out_dir: str | Path, batch_size: int = 8,
                      progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Trunk features of every distinct frame under ``frames_dir`` (its ``part-*.parquet``: the
     ``image`` column and the non-null ``wrist_image`` frames) -> ``out_dir/features.parquet`` +
@@ -59,11 +59,19 @@ def compute_features(frames_dir: str | Path, model: Any, out_dir: str | Path, ba
     ``wrist_frames``: wrist frames read, ``distinct_frames``: rows cached).
 
     A frame that cannot be decoded raises ``ValueError`` naming the file, episode and step, before
-    anything is written. ``progress(n)`` is called with the frames done after each batch."""
+    anything is written. ``progress(n)`` is called with the frames done after each batch.
+
+    The trunk runs as the graph every evaluation query runs (lada.inference.trunk_graph; the meta's
+    ``graph`` says which ran), 8 frames a forward: 64 ran slower per frame (the activations of a
+    batch that size leave the cache)."""
     from lada.data.frames import decode_resize, part_files
+    from lada.inference import GRAPH, trunk_graph
     if "image" not in model.frozen_trunks():
         raise ValueError("lada features needs a frozen image trunk: model.freeze must be 'towers'")
     model.eval()
+    graph = trunk_graph(model)
+    # the graph's output, flattened as LadaModel.trunk_image_features flattens the eager trunk's
+    trunk = (lambda x: graph(x).flatten(1)) if graph is not None else model.trunk_image_features
     t0 = time.perf_counter()
     keys: list[bytes] = []
     seen: set[bytes] = set()
@@ -74,7 +82,8 @@ def compute_features(frames_dir: str | Path, model: Any, out_dir: str | Path, ba
     def flush() -> None:
         if pending:
             x = model.preprocess(torch.stack(pending))
-            feats.append(model.trunk_image_features(x).float().numpy())
+            with torch.no_grad():
+                feats.append(trunk(x).float().numpy())
             pending.clear()
             if progress is not None:
                 progress(frames + wrist_frames)
@@ -108,7 +117,7 @@ def compute_features(frames_dir: str | Path, model: Any, out_dir: str | Path, ba
                     flush()
     flush()
     arr = np.concatenate(feats) if feats else np.zeros((0, model.trunk_feature_dim), np.float32)
-    meta = {**model_signature(model), "frames": frames, "wrist_frames": wrist_frames, "distinct_frames": len(keys),
+    meta = {**model_signature(model), "graph": GRAPH if graph is not None else "eager", "frames": frames, "wrist_frames": wrist_frames, "distinct_frames": len(keys),
             "seconds": round(time.perf_counter() - t0, 2), "source": str(frames_dir)}
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -266,7 +266,12 @@ class FinetuneConfig(RunConfig):
     primitives: Mapping[str, Any] = field(default_factory=dict)   # used when there is no checkpoint
     normalization: str = "q01_q99"                        # action targets -> [-1, 1] per dimension
     task_ratio: Any = 1.0            # fraction of each task's demonstrations used (float, or instruction -> fraction)
+    source_ratio: Mapping[str, float] = field(default_factory=dict)   # source name -> the fraction kept of
+    # each of its instructions that task_ratio does not name (the generalization study's data ratio:
+    # source names, unlike instructions, can be set from `dvc exp run -S`)
     instructions: tuple[str, ...] | None = None           # restrict training to these tasks
+    exclude_instructions: tuple[str, ...] = ()           # never trained on: task_ratio 0 for each (a list
+    # value, so a profile can set it where instruction keys cannot be written)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "model", _model_config(self.model))
@@ -281,6 +286,12 @@ class FinetuneConfig(RunConfig):
             raise ValueError(f"task_ratio must be in [0, 1] (or a dict of such per instruction), got {self.task_ratio}")
         if isinstance(self.task_ratio, Mapping):
             object.__setattr__(self, "task_ratio", dict(self.task_ratio))
+        object.__setattr__(self, "source_ratio", dict(self.source_ratio or {}))
+        object.__setattr__(self, "exclude_instructions", tuple(str(i) for i in self.exclude_instructions or ()))
+        bad = {k: v for k, v in self.source_ratio.items()
+               if not isinstance(v, (int, float)) or not 0 <= v <= 1 or k not in (self.sources or {})}
+        if bad:
+            raise ValueError(f"source_ratio must map names of sources {sorted(self.sources or {})} to [0, 1], got {bad}")
         if self.pretrained is not None and not isinstance(self.pretrained, str):
             raise ValueError(f"pretrained must be a checkpoint path or null, got {self.pretrained!r}")
         self.spec()

@@ -242,10 +242,13 @@ def run(job: Job, out_dir: str | Path, info: D.DistInfo, log_fn: LogFn | None = 
         if cfg.keep_periodic:
             C.save(C.periodic_path(out_dir, step), payload)
 
+    # train mode once, and again after each held-out evaluation (which leaves eval mode): the call
+    # walks every submodule of both towers, ~2.6 ms (python benchmarks/inference.py), which every
+    # step once paid, a tenth of a fine-tuning step on cached features
+    module.train()
     for step in range(start, cfg.steps):
         n = step + 1                                          # optimizer steps done after this one
         t0 = time.perf_counter()
-        module.train()
         batch = next(job.stream)
         local = batch["image"].shape[0]
         images = job.augment(batch["image"], step_generator(cfg.seed, step),
@@ -271,6 +274,7 @@ def run(job: Job, out_dir: str | Path, info: D.DistInfo, log_fn: LogFn | None = 
         if n % cfg.eval_every == 0 or n == cfg.steps:
             heldout = job.evaluate(module)
             emit(_flatten(heldout, "heldout."), n)
+            module.train()
         if n % cfg.checkpoint_every == 0 or n == cfg.steps:
             save(n)
     if heldout is None:                                       # resumed a finished run

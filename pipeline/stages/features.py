@@ -14,7 +14,7 @@ def features(
     out: Path = typer.Option(..., help="cache directory (data/features/<dataset>)"),
     params: Path = typer.Option(Path("params.yaml"), help="params file (its `model` section names the towers)"),
     metrics: Optional[Path] = typer.Option(None, help="metrics JSON (default reports/metrics/features@<name>.json)"),
-    batch_size: int = typer.Option(64, help="frames per trunk forward"),
+    batch_size: int = typer.Option(8, help="frames per trunk forward"),
     threads: int = typer.Option(1, help="torch threads (the scheduler runs one stage a core)"),
 ) -> None:
     """Cache the image trunk's features of one dataset's frames (needs model.freeze: towers)."""

@@ -46,7 +46,8 @@ def tables(
         from lada.report_robustness import write_robustness
         written += write_robustness(metrics, out, vs)
         figs = out / "figures"
-        written.append(Rp.plot_generalization(metrics, figs / "generalization.png"))
+        from lada.report_generalization import write_generalization
+        written += write_generalization(metrics, out)
         written.append(Rp.plot_mimicgen_multitask(metrics, figs / "mimicgen_multitask.png"))
         by_stage: dict[str, dict[str, dict]] = {}
         for csv in csvs:

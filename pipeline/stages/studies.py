@@ -1,8 +1,8 @@
 """The paper's two transfer studies, as stages over checkpoints that `lada finetune` wrote.
 
-* `lada eval_generalization --variant V` (LIBERO-Goal): the checkpoints fine-tuned with the
-  held-out instructions kept at each training-data ratio (``finetune.benchmarks.goal_r<ratio>``)
-  are rolled out on the cross-task and on the similar-task held-out instructions.
+* `lada eval_generalization --variant V` (LIBERO-Goal): the checkpoint of each bar of params
+  ``generalization.models`` (each training-data ratio's, and the control's) is rolled out on the
+  cross-task and on the similar-task held-out instructions, the same init states for every bar.
 * `lada mimicgen_multitask --variant V`: single-task checkpoints (``finetune.benchmarks.single_<F>``)
   on their own task, beside the multi-task checkpoint's per-task results from `eval_mimicgen@V`.
 
@@ -24,13 +24,26 @@ def _finish(run: Any, path: Path, result: dict[str, Any]) -> None:
     typer.echo(json.dumps({k: v for k, v in result.items() if k in ("settings", "modes")}, default=str)[:2000])
 
 
+def generalization_bars(g: dict[str, Any]) -> dict[str, str]:
+    """params ``generalization`` -> bar ("0", "20", "50", "100": a ratio, from ``models.r<ratio>``;
+    "control") -> the fine-tuning benchmark whose checkpoint it rolls out (``models/finetune/<variant>-<benchmark>``): every ratio
+    of ``ratios``, then the control bar. A ratio without a model is a ValueError naming it."""
+    models = {str(k): str(v) for k, v in dict(g.get("models") or {}).items()}
+    ratios = [str(int(r)) for r in g.get("ratios", [0, 20, 50, 100])]
+    missing = [f"r{r}" for r in ratios if f"r{r}" not in models]
+    if missing:
+        raise ValueError(f"params generalization.models has no fine-tune for {missing}")
+    return {**{r: models[f"r{r}"] for r in ratios}, **({"control": models["control"]} if "control" in models else {})}
+
+
 def eval_generalization(
-    variant: str = typer.Option(..., help="variant whose goal_r<ratio> fine-tunes are evaluated"),
+    variant: str = typer.Option(..., help="variant whose generalization fine-tunes are evaluated"),
     models: Path = typer.Option(Path("models/finetune"), help="folder of fine-tuned runs"),
     out: Path = typer.Option(Path("data/eval/generalization"), help="episode records folder"),
     metrics: Optional[Path] = typer.Option(None, help="default reports/metrics/eval_generalization@<variant>.json"),
 ) -> None:
-    """Cross-task and similar-task generalization on LIBERO-Goal at each training-data ratio."""
+    """Cross-task and similar-task generalization on LIBERO-Goal: each training-data ratio's model
+    and the control bar's, zero-shot on the held-out instructions (params generalization)."""
     from pipeline import tracking
     from pipeline.params import load_params
     from pipeline.stages.evaluate import eval_section, provenance, run_evaluations
@@ -41,6 +54,10 @@ def eval_generalization(
     settings = {"cross_task": list(g.get("cross_task") or []), "similar_task": list(g.get("similar_task") or [])}
     if not all(settings.values()):
         raise typer.BadParameter("params generalization.cross_task and .similar_task must list instructions")
+    try:
+        bars = generalization_bars(g)
+    except ValueError as e:
+        raise typer.BadParameter(str(e)) from e
     with tracking.stage_run("eval_generalization", variant, params, keys=["profile", "generalization"]) as run:
         from lada.sim.base import get_suite
 
@@ -49,17 +66,18 @@ def eval_generalization(
         unknown = [i for v in settings.values() for i in v if i not in by_instr]
         if unknown:
             raise typer.BadParameter(f"held-out instructions not in {g.get('suite')}: {unknown}")
-        # All ratio x setting evaluations through one worker pool (8 one-episode evaluations in the
-        # default profile: one pool each spent most of its time starting up, with one core idle).
-        ratios = [int(r) for r in g.get("ratios", [0, 20, 50, 100])]
-        plans = {f"r{ratio}/{setting}": (models / f"{variant}-goal_r{ratio}" / "model.pt",
-                                         [by_instr[i] for i in instrs], out / variant / f"r{ratio}" / setting)
-                 for ratio in ratios for setting, instrs in settings.items()}
+        # every bar x setting through one worker pool: the same init states, so bars and variants pair
+        plans = {f"{bar}/{setting}": (models / f"{variant}-{bench}" / "model.pt",
+                                      [by_instr[i] for i in instrs], out / variant / f"r{bar}" / setting)
+                 for bar, bench in bars.items() for setting, instrs in settings.items()}
         summaries = run_evaluations(plans, section, run, g.get("trials"), int(section.get("workers") or 1), params)
-        blocks = {setting: {str(ratio): summaries[f"r{ratio}/{setting}"]["overall"] for ratio in ratios}
+        # each bar's overall block and its outcomes (episode key -> 0|1), which the figure pairs
+        blocks = {setting: {bar: {**summaries[f"{bar}/{setting}"]["overall"],
+                                  "outcomes": summaries[f"{bar}/{setting}"]["episodes"]} for bar in bars}
                   for setting in settings}
         result = {"benchmark": "generalization", "variant": variant, **provenance(params),
-                  "instructions": settings, "settings": blocks}
+                  "instructions": settings, "reading": str(g.get("reading") or ""), "models": bars,
+                  "settings": blocks}
         _finish(run, metrics or Path("reports/metrics") / f"eval_generalization@{variant}.json", result)
 
 
