@@ -22,7 +22,7 @@ from lada.report import DASH, Rate, _bars, _by_variant, _figure, _save, pooled, 
 from lada.stats import paired_difference
 
 SETTINGS = (("cross_task", "cross-task"), ("similar_task", "similar-task"))
-REFERENCE, BASELINE = "lada", "clip_rt"
+REFERENCE, BASELINE = V.REFERENCE_VARIANT, V.BASELINE_VARIANT
 
 
 def _ratios() -> list[str]:

@@ -61,11 +61,12 @@ finetune:
       sources: {~Coffee_D0: , ~Coffee_D1: , ~Stack_D1: , ~StackThree_D0: , ~StackThree_D1: , ~Threading_D0: ,
                 ~ThreePieceAssembly_D0: , ~ThreePieceAssembly_D1: }
     # the study's fine-tunes on LIBERO-Goal alone, as libero here; r0 would then have no data at all,
-    # so one training task stays in (the smoke profile exercises the stages, it measures nothing)
+    # and r20 too (2 demonstrations a task): every training task stays in (the smoke profile
+    # exercises the stages, it measures nothing)
     goal_r0: {steps: 10, sources: {~libero_spatial: , ~libero_object: , ~libero_10: },
               source_ratio: {libero_goal: 1.0}}
-    goal_r20: {steps: 10, sources: {~libero_spatial: , ~libero_object: , ~libero_10: }}
-    goal_r50: {steps: 10, sources: {~libero_spatial: , ~libero_object: , ~libero_10: }}
+    goal_r20: {steps: 10, sources: {~libero_spatial: , ~libero_object: , ~libero_10: }, source_ratio: {libero_goal: 1.0}}
+    goal_r50: {steps: 10, sources: {~libero_spatial: , ~libero_object: , ~libero_10: }, source_ratio: {libero_goal: 1.0}}
     goal_counterpart: {steps: 10, sources: {~libero_spatial: , ~libero_object: , ~libero_10: }}
     single_Stack: {steps: 10, heldout_fraction: 0.3}
     # the study stage trains all three single-task models; at this scale the multi-task study
