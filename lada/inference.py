@@ -25,7 +25,7 @@ from typing import Any
 import torch
 from torch import nn
 
-GRAPH = "torchscript-frozen"          # recorded in the feature cache's signature (lada.data.features)
+GRAPH = "torchscript-frozen"          # recorded in the feature cache's meta.json ("graph"; lada.data.features)
 
 
 class FrozenTrunk(nn.Module):

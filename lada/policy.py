@@ -54,7 +54,7 @@ def build_model(path: str | Path, device: str) -> tuple[Any, dict[str, Any], flo
     model.load_state_dict(ck["model"])
     model.to(device).eval()
     # the frozen image trunk as the graph the feature cache was computed with (lada.inference):
-    # a query's frame costs 9 ms there instead of 14 ms
+    # 1.5-1.9x cheaper a frame (python benchmarks/inference.py)
     from lada.inference import optimize_trunk
     optimize_trunk(model)
     aug = cfg.get("augment", {})
