@@ -101,8 +101,8 @@ stages:
         - reports/metrics/features@${key}.json:
             cache: false
 
-  pretrain:                                # the LaDA objective and its ablations, CLIP-RT*
-    foreach: ${variants}
+  pretrain:                                # the LaDA objective and its ablations, CLIP-RT*, under each seed
+    foreach: ${runs}                       # <variant> and its seed replicas <variant>-s<seed> (params runs)
     do:
       cmd: lada pretrain --variant ${item} --resume-auto     # an interrupted repro continues its checkpoint
       deps:
@@ -249,8 +249,8 @@ stages:
           cache: false
           x: step
 
-  eval_libero:                             # Table 1 and Table 3 rows
-    foreach: ${variants}
+  eval_libero:                             # Table 1 and Table 3 rows: every run of params runs
+    foreach: ${runs}
     do: &eval                              # eval_mimicgen: the same stage for benchmark mimicgen
       vars:
         - benchmark: libero
@@ -532,6 +532,8 @@ stages:
       - lada/report.py
       - lada/report_robustness.py
       - lada/report_generalization.py
+      - lada/report_seeds.py
+      - lada/report_rows.py
       - lada/variants.py
       - lada/soft_labels.py
       - lada/baselines/clip_rt.py
@@ -549,6 +551,8 @@ stages:
       - reports/figures/generalization.png:
           cache: false
       - reports/figures/mimicgen_multitask.png:
+          cache: false
+      - reports/figures/libero_seeds.png:
           cache: false
       - reports/figures/curves_pretrain.png:
           cache: false

@@ -284,7 +284,13 @@ multitask:                       # MimicGen single- vs multi-task (paper's multi
   tasks: {Stack: Stack_D0, StackThree: StackThree_D0, Threading: Threading_D0}
 
 # ---- the sweep ---------------------------------------------------------------------------------------
-variants: [lada, no_scl, no_aw, clip_rt]   # pretrain@<v>, eval_libero@<v>: Table 1 and the ablation Table 3
+variants: [lada, no_scl, no_aw, clip_rt]   # Table 1 and the ablation Table 3's rows
+runs: [lada, no_scl, no_aw, clip_rt,       # pretrain@<run> -> finetune@<run>-libero -> eval_libero@<run>:
+       lada-s1, no_scl-s1, no_aw-s1, clip_rt-s1,   # each Table 1 variant under three seeds, on the same
+       lada-s2, no_scl-s2, no_aw-s2, clip_rt-s2]   # demonstrations and episodes. <variant> trains with the
+                                 # top-level seed, <variant>-s<k> with seed k (lada.variants.parse_run);
+                                 # Tables 1 and 3 pool a variant's seeds (lada/report_seeds.py). The
+                                 # other studies use the <variant> runs
 benchmarks: [libero, mimicgen]
 mimicgen_variants: [lada, no_scl, clip_rt]  # eval_mimicgen@<v>: Table 2's measured rows (paper.yaml: all four)
 finetune_runs:                   # finetune@<variant>-<benchmark>: every variant on LIBERO, mimicgen_variants
@@ -292,6 +298,14 @@ finetune_runs:                   # finetune@<variant>-<benchmark>: every variant
   no_scl-libero: {variant: no_scl, benchmark: libero}       # checks the three lists agree)
   no_aw-libero: {variant: no_aw, benchmark: libero}
   clip_rt-libero: {variant: clip_rt, benchmark: libero}
+  lada-s1-libero: {variant: lada-s1, benchmark: libero}     # the seed replicas of params runs
+  no_scl-s1-libero: {variant: no_scl-s1, benchmark: libero}
+  no_aw-s1-libero: {variant: no_aw-s1, benchmark: libero}
+  clip_rt-s1-libero: {variant: clip_rt-s1, benchmark: libero}
+  lada-s2-libero: {variant: lada-s2, benchmark: libero}
+  no_scl-s2-libero: {variant: no_scl-s2, benchmark: libero}
+  no_aw-s2-libero: {variant: no_aw-s2, benchmark: libero}
+  clip_rt-s2-libero: {variant: clip_rt-s2, benchmark: libero}
   lada-mimicgen: {variant: lada, benchmark: mimicgen}
   no_scl-mimicgen: {variant: no_scl, benchmark: mimicgen}
   clip_rt-mimicgen: {variant: clip_rt, benchmark: mimicgen}

@@ -20,7 +20,6 @@ import csv
 import json
 import math
 import os
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
@@ -32,46 +31,10 @@ from lada import variants as V
 from lada.fileio import atomic_write
 from lada.variants import ABLATION_VARIANTS, BASELINE_VARIANT, REFERENCE_VARIANT, VARIANT_NAMES  # noqa: F401
 from lada.stats import PairedDiff, newcombe_paired_interval, paired_difference, wilson_interval  # noqa: F401
+from lada.report_rows import DASH, MeasuredRow, Rate, _figure, _fmt_params, _md, _save, _source, pooled, rate_from_block  # noqa: F401
+from lada.report_seeds import SEED_NOTE, seed_counts, seeded_rows, seeds_text
 
-DASH = "—"
 DEFAULT_VARIANTS = VARIANT_NAMES          # the registry's (lada.variants), in its order
-
-
-@dataclass(frozen=True)
-class Rate:
-    """A measured success rate: k of n, in % with its Wilson 95% interval."""
-
-    k: int
-    n: int
-    pct: float
-    lo: float
-    hi: float
-
-    @classmethod
-    def of(cls, k: int, n: int) -> "Rate":
-        lo, hi = wilson_interval(k, n)
-        return cls(int(k), int(n), 100.0 * k / n if n else 0.0, 100.0 * float(lo), 100.0 * float(hi))
-
-
-def rate_from_block(block: Mapping[str, Any] | None, where: str = "") -> Rate | None:
-    """A summary block (evaluator's or ``ci_low/ci_high/n`` form) -> :class:`Rate`; None if absent."""
-    if not block:
-        return None
-    try:
-        n = int(block.get("episodes", block.get("n")))
-        k = int(block["successes"]) if "successes" in block else int(round(float(block["success_rate"]) * n))
-    except (KeyError, TypeError, ValueError):
-        raise ValueError(f"metrics block {where or block!r} needs episodes|n and successes|success_rate") from None
-    if not 0 <= k <= n:
-        raise ValueError(f"metrics block {where}: successes {k} outside [0, {n}]")
-    return Rate.of(k, n) if n else None
-
-
-def pooled(rates: Sequence[Rate | None]) -> Rate | None:
-    """All-episodes rate over columns (the paper's Avg when every column has the same n); None if any is missing."""
-    if not rates or any(r is None for r in rates):
-        return None
-    return Rate.of(sum(r.k for r in rates), sum(r.n for r in rates))
 
 
 def load_metrics(metrics_dir: str | os.PathLike[str]) -> list[dict[str, Any]]:
@@ -98,75 +61,21 @@ def _by_variant(metrics: Iterable[Mapping[str, Any]], benchmark: str) -> dict[st
     return found
 
 
-@dataclass(frozen=True)
-class MeasuredRow:
-    variant: str
-    model: str
-    source: str                      # "measured · <profile> · <commit> · <date>"
-    values: tuple[Rate | None, ...]
-    avg: Rate | None
-    params: str | None = None
-    episodes: Mapping[str, int] | None = None      # episode key -> 0|1 over the row's columns
-    paired: PairedDiff | None = None               # LaDA - this row, on the same episodes
-    inputs: tuple[str, ...] | None = None          # what the policy read besides the instruction
-
-
-def _source(m: Mapping[str, Any] | None) -> str:
-    if m is None:
-        return "measured · not run"
-    commit = str(m.get("commit") or "unknown")[:7] + ("+dirty" if m.get("dirty") else "")
-    return " · ".join(["measured", str(m.get("profile") or "unknown profile"), commit, str(m.get("date") or "undated")[:10]])
-
-
-def _fmt_params(n: Any) -> str | None:
-    if not isinstance(n, (int, float)) or n <= 0:
-        return None
-    for unit, div in (("B", 1e9), ("M", 1e6), ("K", 1e3)):
-        if n >= div:
-            return f"{n / div:.1f}{unit}"
-    return str(int(n))
-
-
 def measured_rows(metrics: Iterable[Mapping[str, Any]], benchmark: str, suites: Sequence[str],
                   variants: Sequence[str] = DEFAULT_VARIANTS) -> list[MeasuredRow]:
-    """One row per variant (in ``variants`` order); suites we have no block for are None."""
-    found = _by_variant(metrics, benchmark)
-    rows = []
-    for v in [*variants, *sorted(set(found) - set(variants))]:
-        m = found.get(v)
-        per = (m or {}).get("per_suite", (m or {}).get("suite", {}))
-        vals = tuple(rate_from_block(per.get(s), f"{(m or {}).get('_file', benchmark)}:{s}") for s in suites)
-        eps = {k: int(x) for k, x in ((m or {}).get("episodes") or {}).items() if k.split("/")[0] in suites}
-        inputs = (m or {}).get("policy_inputs")
-        rows.append(MeasuredRow(v, V.label(v), _source(m), vals, pooled(vals),
-                                _fmt_params((m or {}).get("n_params")), eps or None,
-                                inputs=tuple(inputs) if inputs else None))
-    return with_paired(rows)
-
-
-def with_paired(rows: Sequence[MeasuredRow], reference: str = REFERENCE_VARIANT) -> list[MeasuredRow]:
-    """Each row but the reference's gains ``paired``: reference - row on their common episodes."""
-    ref = next((r for r in rows if r.variant == reference and r.episodes), None)
-    out = []
-    for r in rows:
-        if ref is not None and r.variant != reference and r.episodes:
-            r = dataclasses.replace(r, paired=paired_difference(ref.episodes, r.episodes))
-        out.append(r)
-    return out
+    """One row per variant (in ``variants`` order), pooled over its training seeds where it has
+    several (:func:`lada.report_seeds.seeded_rows`); suites we have no block for are None."""
+    return seeded_rows(metrics, benchmark, suites, variants)
 
 
 # ---------------------------------------------------------------- rendering
-
-def _md(s: str) -> str:
-    """Escape what GitHub Markdown would read as emphasis or a column break ("CLIP-RT*")."""
-    return s.replace("\\", "\\\\").replace("*", "\\*").replace("_", "\\_").replace("|", "\\|")
-
 
 def _md_cell(r: Rate | None) -> str:
     return DASH if r is None else f"{r.pct:.1f} ({r.lo:.1f}–{r.hi:.1f})"
 
 
 PAIRED_HEAD = "LaDA − row (paired, pp)"
+SEEDS_HEAD = "Per seed (Avg)"
 
 
 def _paired_text(row: MeasuredRow) -> str:
@@ -235,24 +144,36 @@ def _notes(spec: TableSpec, rows: Sequence[MeasuredRow]) -> list[str]:
         notes.append("Observations each measured policy read besides the instruction: " + "; ".join(
             f"{m}: {', '.join(i)}" for m, i in reads.items()) + " (image = agentview; the paper's LaDA reads "
             "the agentview frame only, MimicGen's protocol gives wrist_image and state too).")
+    many = [n for n in seed_counts(rows) if n > 1]
+    if many:
+        notes.append(SEED_NOTE.format(seeds=", ".join(map(str, seed_counts(rows)))))
     if any(r is None for row in rows for r in row.values):
         notes.append(f"{DASH} = not measured (no evaluation result for that variant/column); never read it as 0.")
     return notes
 
 
+def _extra_heads(spec: TableSpec, rows: Sequence[MeasuredRow]) -> list[str]:
+    """The columns after Avg: the paired difference, and Per seed where a row has several seeds."""
+    return [*([PAIRED_HEAD] if spec.paired else []), *([SEEDS_HEAD] if any(r.per_seed for r in rows) else [])]
+
+
+def _extra_cells(spec: TableSpec, rows: Sequence[MeasuredRow], m: MeasuredRow) -> list[str]:
+    return [*([_paired_text(m)] if spec.paired else []), *([seeds_text(m)] if any(r.per_seed for r in rows) else [])]
+
+
 def render_markdown(spec: TableSpec, rows: Sequence[MeasuredRow]) -> str:
-    extra = [PAIRED_HEAD] if spec.paired else []
+    extra = _extra_heads(spec, rows)
     head = ["Model", "Source", *(["Params"] if spec.with_params else []), *spec.columns, "Avg", *extra]
     lines = [f"### {spec.title}", "", "| " + " | ".join(head) + " |",
              "|" + "|".join([":--", ":--", *([":-:"] if spec.with_params else [])]
                             + ["--:"] * (len(spec.columns) + 1 + len(extra))) + "|"]
     for r in spec.reported:
         cells = [_md(r.model), "reported", *([r.params or "/"] if spec.with_params else []),
-                 *(_num(v, spec.decimals) for v in r.values), _num(r.avg, spec.decimals), *([""] if extra else [])]
+                 *(_num(v, spec.decimals) for v in r.values), _num(r.avg, spec.decimals), *([""] * len(extra))]
         lines.append("| " + " | ".join(cells) + " |")
     for m in rows:
         cells = [f"**{_md(m.model)}** (ours)", _md(m.source), *([m.params or DASH] if spec.with_params else []),
-                 *(_md_cell(v) for v in m.values), _md_cell(m.avg), *([_paired_text(m)] if extra else [])]
+                 *(_md_cell(v) for v in m.values), _md_cell(m.avg), *_extra_cells(spec, rows, m)]
         lines.append("| " + " | ".join(cells) + " |")
     lines += [""] + [f"- {n}" for n in _notes(spec, rows)]
     return "\n".join(lines) + "\n"
@@ -261,7 +182,7 @@ def render_markdown(spec: TableSpec, rows: Sequence[MeasuredRow]) -> str:
 def render_latex(spec: TableSpec, rows: Sequence[MeasuredRow]) -> str:
     """A ``table`` (``table*`` when wide) with booktabs rules: reported block, then measured block."""
     env = "table*" if spec.wide else "table"
-    extra = [PAIRED_HEAD] if spec.paired else []
+    extra = _extra_heads(spec, rows)
     ncols = 2 + int(spec.with_params) + len(spec.columns) + 1 + len(extra)
     colspec = "ll" + ("c" if spec.with_params else "") + "c" * (len(spec.columns) + 1 + len(extra))
     head = ["Model", "Source", *(["Params"] if spec.with_params else []), *spec.columns, "Avg", *extra]
@@ -271,14 +192,14 @@ def render_latex(spec: TableSpec, rows: Sequence[MeasuredRow]) -> str:
            " & ".join(f"\\textbf{{{_tex_escape(h)}}}" for h in head) + " \\\\", "\\midrule"]
     for r in spec.reported:
         cells = [_tex_escape(r.model), "reported", *([_tex_escape(r.params or "/")] if spec.with_params else []),
-                 *(_num(v, spec.decimals) for v in r.values), _num(r.avg, spec.decimals), *([""] if extra else [])]
+                 *(_num(v, spec.decimals) for v in r.values), _num(r.avg, spec.decimals), *([""] * len(extra))]
         out.append(" & ".join(cells) + " \\\\")
     out.append("\\midrule")
     for m in rows:
         cells = [f"\\textbf{{{_tex_escape(m.model)}}} (ours)", f"{{\\scriptsize {_tex_escape(m.source)}}}",
                  *([_tex_escape(m.params or DASH)] if spec.with_params else []),
                  *(_tex_cell(v) for v in m.values), _tex_cell(m.avg),
-                 *([f"{{\\scriptsize {_tex_escape(_paired_text(m))}}}"] if extra else [])]
+                 *(f"{{\\scriptsize {_tex_escape(c)}}}" for c in _extra_cells(spec, rows, m))]
         out.append(" & ".join(cells) + " \\\\")
     out += ["\\bottomrule", "\\end{tabular}",
             f"\\par\\smallskip\\parbox{{0.95\\linewidth}}{{\\footnotesize {' '.join(_tex_escape(n.replace('*', '')) for n in _notes(spec, rows))}}}",
@@ -316,23 +237,6 @@ def write_tables(metrics: Sequence[Mapping[str, Any]], out_dir: str | os.PathLik
 
 
 # ---------------------------------------------------------------- figures
-
-def _save(fig: Any, path: str | os.PathLike[str]) -> Path:
-    import io
-    import matplotlib.pyplot as plt
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
-    plt.close(fig)
-    return atomic_write(path, buf.getvalue())
-
-
-def _figure(ncols: int, width: float = 4.2, height: float = 3.4) -> tuple[Any, np.ndarray]:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, ncols, figsize=(width * ncols, height), squeeze=False)
-    return fig, axes[0]
-
 
 def _bars(ax: Any, groups: Sequence[str], series: Mapping[str, Sequence[Rate | None]]) -> None:
     """Grouped bars with Wilson error bars; a missing rate is an empty slot marked "—"."""

@@ -171,6 +171,35 @@ def get_variant(name: str) -> Variant:
         raise ValueError(f"unknown variant {name!r}; known: {', '.join(VARIANT_NAMES)}") from None
 
 
+# A seed replica of a variant's learning chain is the run ``<variant>-s<seed>`` (``lada-s1``: LaDA
+# trained with seed 1): its run folders, DVC stages and MLflow runs carry the run name; a bare
+# variant name is the run under params' top-level ``seed``. The '-s' cannot clash with a variant:
+# variant names are identifiers of lowercase letters and underscores.
+SEED_SEPARATOR = "-s"
+
+
+def run_name(variant: str, seed: int | None = None) -> str:
+    """The run of ``variant`` under ``seed`` (None: the top-level seed's, the bare name)."""
+    get_variant(variant)
+    if seed is None:
+        return variant
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"a run's seed must be an int >= 0, got {seed!r}")
+    return f"{variant}{SEED_SEPARATOR}{seed}"
+
+
+def parse_run(name: str) -> tuple[str, int | None]:
+    """``"lada-s1" -> ("lada", 1)``, ``"lada" -> ("lada", None)``; ``ValueError`` naming the known
+    variants for anything else (``scratch``, a fine-tune without pretraining, is the caller's)."""
+    base, sep, tail = str(name).rpartition(SEED_SEPARATOR)
+    if sep and base in VARIANTS and tail.isdigit() and str(int(tail)) == tail:
+        return base, int(tail)
+    if name in VARIANTS:
+        return str(name), None
+    raise ValueError(f"unknown run {name!r}: a variant ({', '.join(VARIANT_NAMES)}) or "
+                     f"<variant>{SEED_SEPARATOR}<seed> (e.g. {VARIANT_NAMES[0]}{SEED_SEPARATOR}1)")
+
+
 def get_family(objective: str) -> Family:
     """The family of a fine-tuning objective name (``FinetuneConfig.objective``)."""
     try:

@@ -91,8 +91,11 @@ embeddings:
 multitask:
   tasks: {~StackThree: , ~Threading: }
 variants: [lada, clip_rt]        # the method and the baseline on LIBERO (Table 3's ablation rows: not measured)
+runs: [lada, clip_rt, lada-s1]   # one seed replica: Table 1's pooled-over-seeds row and its bootstrap run
 mimicgen_variants: [lada]        # Table 2 and the multi-task study's multi-task model: LaDA's
 finetune_runs: {~no_scl-libero: , ~no_aw-libero: , ~no_scl-mimicgen: , ~clip_rt-mimicgen: ,
+                ~no_scl-s1-libero: , ~no_aw-s1-libero: , ~clip_rt-s1-libero: , ~lada-s2-libero: ,
+                ~no_scl-s2-libero: , ~no_aw-s2-libero: , ~clip_rt-s2-libero: ,
                 +lada-twin: {variant: lada, benchmark: twin},
                 ~clip_rt-goal_r0: , ~clip_rt-goal_r20: , ~clip_rt-goal_r50: , ~clip_rt-goal_counterpart: }
 twin_variants: [lada]            # every kind of stage runs here, the twin's too (params/twin.yaml)

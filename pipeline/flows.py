@@ -34,13 +34,14 @@ from prefect.exceptions import MissingContextError
 from prefect.futures import wait
 from prefect.task_runners import ProcessPoolTaskRunner
 
-from lada.variants import VARIANT_NAMES
+from lada.variants import VARIANT_NAMES, parse_run
 from pipeline.dvcfile import (Stage, downstream_closure, load_stages, remove_outs, repro_under_parent, run_dvc, stale_stages, tail,
                               tool_env, topological, upstream)
 from pipeline.params import load_params
 
 DEFAULT_VARIANTS = list(VARIANT_NAMES)          # the registry's (lada.variants)
 DEFAULT_BENCHMARKS = ["libero", "mimicgen"]
+SEEDED_BENCHMARK = "libero"      # eval_libero runs every entry of params runs: the seed replicas too
 EVAL_RETRIES = 2                 # a crashed eval shard is retried; the evaluator resumes from its saved shards
 
 
@@ -63,10 +64,14 @@ def stage_names(variants: list[str], benchmarks: list[str], params: dict[str, An
     """The stages an ablation sweep runs, named as ``dvc.yaml``'s foreach expands them: for each
     variant ``pretrain@v``, and for each benchmark that evaluates it ``finetune@v-b`` and ``eval_b@v``.
     A benchmark evaluates the variants of params ``<benchmark>_variants`` where that key exists
-    (the default profile: ``mimicgen_variants``), else every variant."""
+    (the default profile: ``mimicgen_variants``), else every variant. LIBERO (Table 1) evaluates
+    each variant's seed replicas too: the runs of params ``runs`` of a chosen variant
+    (``lada-s1``: ``pretrain@lada-s1 -> finetune@lada-s1-libero -> eval_libero@lada-s1``)."""
     params = params or {}
-    names = [f"pretrain@{v}" for v in variants]
+    replicas = [r for r in params.get("runs") or [] if r not in variants and parse_run(r)[0] in variants]
+    names = [f"pretrain@{v}" for v in [*variants, *replicas]]
     pairs = [(v, b) for b in benchmarks for v in variants if v in (params.get(f"{b}_variants") or variants)]
+    pairs += [(r, b) for b in benchmarks if b == SEEDED_BENCHMARK for r in replicas]
     names += [f"finetune@{v}-{b}" for v, b in pairs]
     names += [f"eval_{b}@{v}" for v, b in pairs]
     return names

@@ -320,12 +320,15 @@ def run_tags(stage: str, item: str | None, params: Mapping[str, Any], keys: list
 
 @contextlib.contextmanager
 def stage_run(stage: str, item: str | None, params: Mapping[str, Any], parent: str | None = None,
-              keys: list[str] | None = None, curve_path: str | os.PathLike[str] | None = None) -> Iterator[StageRun]:
+              keys: list[str] | None = None, curve_path: str | os.PathLike[str] | None = None,
+              tags: Mapping[str, str] | None = None) -> Iterator[StageRun]:
     """One MLflow run for one stage execution, named ``<stage>@<item>`` (``<stage>`` without an item).
 
     ``params``: the params (``keys`` selects the dotted keys this stage uses, for the params and the
     hash). ``parent``: the parent run id, default ``$LADA_PARENT_RUN_ID``. ``curve_path``: where the
-    step-wise metrics of :meth:`StageRun.log_fn` are written as CSV at the end. The store is checked
+    step-wise metrics of :meth:`StageRun.log_fn` are written as CSV at the end. ``tags``: the run's
+    own (``variant`` and ``seed`` of a training or evaluation run: the UI's "Group by" keys that
+    gather a variant's seed replicas). The store is checked
     first; the run ends FAILED if the body raises (tagged ``error``), KILLED on SIGTERM or SIGINT;
     a RUNNING run of the same name whose process is gone (SIGKILL) is closed KILLED first.
     """
@@ -344,9 +347,9 @@ def stage_run(stage: str, item: str | None, params: Mapping[str, Any], parent: s
     chosen = select(params, keys)
     mlflow.set_tracking_uri(uri)
     close_stale_runs(uri, exp, name)
-    tags = {**run_tags(stage, item, params, keys, parent), PID_TAG: str(os.getpid()), HOST_TAG: socket.gethostname(),
-            **tagging.host_tags()}
-    active = mlflow.start_run(experiment_id=exp, run_name=name, tags=tags)
+    all_tags = {**run_tags(stage, item, params, keys, parent), PID_TAG: str(os.getpid()),
+                HOST_TAG: socket.gethostname(), **tagging.host_tags(), **(tags or {})}
+    active = mlflow.start_run(experiment_id=exp, run_name=name, tags=all_tags)
     status, error = "FAILED", None
     try:
         with _signals_end_the_run():

@@ -104,6 +104,7 @@ def test_eval_refuses_a_bad_checkpoint_before_any_episode(finetuned, eval_cli, t
     (["--tasks", "x"], ["--tasks"]),
     (["--workers", "0"], ["--workers"]),
     (["--variant", "foo"], ["'foo'", "known"]),
+    (["--variant", "lada-s1"], ["--variant lada-s1", "trained with seed 0, not 1"]),   # a replica's own seed
 ])
 def test_eval_validates_every_argument_in_one_line(finetuned, eval_cli, tmp_path, extra, words):
     _one_line_exit_2(eval_cli(finetuned, *extra), *words)
@@ -112,6 +113,8 @@ def test_eval_validates_every_argument_in_one_line(finetuned, eval_cli, tmp_path
 
 def test_eval_with_good_arguments_and_checkpoint_gets_to_the_run(finetuned, eval_cli):
     r = eval_cli(finetuned, "--trials", "2", "--tasks", "0,9")
+    assert isinstance(r.exception, _NoRun), (r.output, r.exception)
+    r = eval_cli(finetuned, "--trials", "2", "--variant", "lada-s0")    # the run name of its own seed
     assert isinstance(r.exception, _NoRun), (r.output, r.exception)
 
 

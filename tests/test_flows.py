@@ -17,6 +17,7 @@ import pytest
 import yaml
 from toy_repo import git_dvc_init
 
+from lada.variants import parse_run
 from pipeline.dvcfile import load_stages, upstream
 
 BIN = Path(sys.executable).parent
@@ -230,7 +231,11 @@ def test_real_dvc_yaml_defines_every_stage_of_the_default_ablation_sweep():
     stages = load_stages(root / "dvc.yaml", params)
     names = stage_names(params["variants"], params["benchmarks"], params)
     pairs = len(params["variants"]) + len(params["mimicgen_variants"])
-    assert len(names) == len(params["variants"]) + 2 * pairs
+    replicas = len(params["runs"]) - len(params["variants"])      # Table 1's seed replicas: LIBERO only
+    assert replicas == 2 * len(params["variants"])
+    assert len(names) == len(params["runs"]) + 2 * (pairs + replicas)
+    assert {"pretrain@no_aw-s2", "finetune@no_aw-s2-libero", "eval_libero@no_aw-s2"} <= set(names)
+    assert "eval_mimicgen@lada-s1" not in names
     assert [n for n in names if n not in stages] == []
     features = {f"features@{d}" for d in params["datasets"]}     # the trunk's feature cache
     assert upstream(stages, "finetune@clip_rt-mimicgen") == {"pretrain@clip_rt", "label"} | features
@@ -261,12 +266,20 @@ def test_every_profile_fine_tunes_exactly_the_pairs_it_evaluates(overlay):
     root = Path(__file__).resolve().parents[1]
     p = load_params(root / "params.yaml", overlay=root / overlay if overlay else None)
     stages = load_stages(root / "dvc.yaml", p)
-    want = ({f"finetune@{v}-libero" for v in p["variants"]} | {f"finetune@{v}-mimicgen" for v in p["mimicgen_variants"]}
+    want = ({f"finetune@{r}-libero" for r in p["runs"]} | {f"finetune@{v}-mimicgen" for v in p["mimicgen_variants"]}
             | {f"finetune@{v}-twin" for v in p["twin_variants"]}
             | {f"finetune@{v}-{b}" for v in p["study_variants"] for b in p["generalization"]["models"].values()})
     assert {n for n in stages if n.startswith("finetune@")} == want
     assert all(k == f"{r['variant']}-{r['benchmark']}" for k, r in p["finetune_runs"].items())
     assert set(p["mimicgen_variants"]) <= set(p["variants"]) and set(p["study_variants"]) <= set(p["mimicgen_variants"])
+    # params runs: every variant's own run, and seed replicas of those variants only, each seed once
+    runs = [parse_run(r) for r in p["runs"]]
+    assert len(set(p["runs"])) == len(p["runs"]) and set(p["variants"]) <= set(p["runs"])
+    assert {v for v, _ in runs} == set(p["variants"])
+    seeds = [(v, p["seed"] if s is None else s) for v, s in runs]
+    assert len(set(seeds)) == len(seeds), f"a seed replica repeats its variant's top-level seed: {p['runs']}"
+    assert {n for n in stages if n.startswith(("pretrain@", "eval_libero@"))} == (
+        {f"pretrain@{r}" for r in p["runs"]} | {f"eval_libero@{r}" for r in p["runs"]})
     assert {f"eval_twin@{v}" for v in p["twin_variants"]} == {n for n in stages if n.startswith("eval_twin@")}
     names = stage_names(p["variants"], p["benchmarks"], p)
     assert [n for n in names if n not in stages] == []

@@ -201,8 +201,8 @@ def test_lada_tables_cli_writes_every_output_and_logs_them(tmp_path, monkeypatch
     assert r.exit_code == 0, r.output + repr(r.exception)
     for rel in ["tables/libero.md", "tables/libero.tex", "tables/mimicgen.md", "tables/mimicgen.tex",
                 "tables/ablation.md", "tables/ablation.tex", "tables/robustness.md", "tables/robustness.tex",
-                "tables/generalization.md", "figures/generalization.png",
-                "figures/mimicgen_multitask.png", "figures/curves_pretrain.png"]:
+                "tables/generalization.md", "tables/pretraining.md", "figures/generalization.png",
+                "figures/mimicgen_multitask.png", "figures/curves_pretrain.png", "figures/libero_seeds.png"]:
         assert (tmp_path / "reports" / rel).stat().st_size > 0, rel
     md = (tmp_path / "reports/tables/libero.md").read_text()
     assert re.findall(r"^\| \*\*(.+?)\*\* \(ours\)", md, re.M) == ["LaDA", "CLIP-RT\\*"]
@@ -211,7 +211,7 @@ def test_lada_tables_cli_writes_every_output_and_logs_them(tmp_path, monkeypatch
         (run_id, name), = db.execute("select run_uuid, name from runs").fetchall()
     assert name == "tables"
     arts = sorted(p.name for p in (tmp_path / "mlartifacts").glob(f"{run_id}/artifacts/*/*"))
-    assert "libero.tex" in arts and "robustness.md" in arts and "generalization.png" in arts and "generalization.md" in arts and len(arts) == 12
+    assert "libero.tex" in arts and "robustness.md" in arts and "generalization.png" in arts and "pretraining.md" in arts and len(arts) == 14
 
 
 @pytest.mark.slow
@@ -317,6 +317,47 @@ def test_tables_carry_lada_minus_row_on_the_same_episodes():
     assert other.paired.n == 80 and other.paired.unpaired == 1
 
 
+def test_a_variant_over_seeds_pools_its_episodes_with_a_seed_aware_interval_and_pairs_within_seeds(tmp_path):
+    """Tables 1 and 3: three seed replicas of a variant (eval summaries with train_seed 0, 1, 2 on
+    the same episodes) are one row: k/n pooled, a cluster-bootstrap interval that widens when the
+    seeds disagree, each seed's Avg, and LaDA - row paired within each seed, then pooled."""
+    from lada import report as Rp
+    from lada.report_seeds import plot_seeds
+    suites = Rp.R.LIBERO_SUITES
+
+    def summary(variant, seed, wins):
+        eps = {f"{s}/0/{i}": int(i < wins[j]) for j, s in enumerate(suites) for i in range(20)}
+        per = {s: {"episodes": 20, "successes": wins[j]} for j, s in enumerate(suites)}
+        return {"benchmark": "libero", "variant": variant, "train_seed": seed, "per_suite": per, "episodes": eps,
+                "profile": "test", "commit": "abc1234", "date": "2026-12-25", "_file": f"{variant}-s{seed}.json"}
+
+    lada = [summary("lada", s, w) for s, w in enumerate([[15, 18, 12, 10], [10, 12, 8, 6], [16, 17, 13, 11]])]
+    agree = [summary("no_scl", s, [8, 10, 6, 4]) for s in range(3)]
+    metrics = lada + agree
+    ref, other = Rp.measured_rows(metrics, "libero", suites, ("lada", "no_scl"))
+    assert (ref.avg.k, ref.avg.n) == (15 + 18 + 12 + 10 + 10 + 12 + 8 + 6 + 16 + 17 + 13 + 11, 240)
+    assert [s for s, _ in ref.per_seed] == [0, 1, 2] and ref.per_seed[1][1].pct == pytest.approx(100 * 36 / 80)
+    # the seeds disagree: the pooled interval is wider than Wilson's over the same 240 episodes
+    wilson = Rp.Rate.of(ref.avg.k, ref.avg.n)
+    assert ref.avg.hi - ref.avg.lo > wilson.hi - wilson.lo
+    assert ref.avg.lo <= ref.avg.pct <= ref.avg.hi
+    # paired within each seed: +27, +8 and +29 episodes of 80, pooled over 240
+    assert other.paired.n == 240 and other.paired.diff == pytest.approx(100 * (27 + 8 + 29) / 240)
+    assert [round(d, 2) for _, d in other.paired_per_seed] == [round(100 * 27 / 80, 2), 10.0, round(100 * 29 / 80, 2)]
+    assert other.paired.lo > 0
+    md = Rp.build_tables(metrics, ("lada", "no_scl"))["libero"][0]
+    assert "Per seed (Avg)" in md and "s0 68.8 · s1 45.0 · s2 71.2" in md and "cluster bootstrap" in md
+    tex = Rp.build_tables(metrics, ("lada", "no_scl"))["libero"][1]
+    assert "Per seed (Avg)" in tex
+    assert plot_seeds([ref, other], tmp_path / "seeds.png", "t").stat().st_size > 0
+    # one variant and seed twice: an error naming both files, never a silent double count
+    with pytest.raises(ValueError, match=r"lada-s1.json and lada-s1.json"):
+        Rp.measured_rows(metrics + [lada[1]], "libero", suites, ("lada",))
+    # seed replicas a row lacks are left out of its pairing: the seeds both sides have
+    one = Rp.measured_rows(lada + agree[:1], "libero", suites, ("lada", "no_scl"))[1]
+    assert one.paired.n == 80 and one.per_seed == ()
+
+
 def test_curves_figure_shows_the_curves_that_matter_in_a_grid(tmp_path):
     cols = ["loss", "L_a", "L_m", "L_IL", "w_CL", "w_IL", "grad_norm", "lr", "samples_per_s",
             "heldout.contrastive.L_a.excess", "heldout.retrieval_accuracy", "heldout.retrieval_majority",
@@ -390,3 +431,23 @@ def test_generalization_table_pairs_the_variants_bar_by_bar(tmp_path):
     table, fig = write_generalization(metrics, tmp_path)
     assert table == tmp_path / "tables" / "generalization.md" and table.read_text() == md
     assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_pretraining_table_gives_mean_and_spread_over_each_variants_seeds():
+    from lada.report_seeds import pretraining_markdown
+
+    def held(rot, la, extra=True):
+        h = {"balanced_accuracy": {"translation": 0.2, "rotation": rot, "gripper": 0.8},
+             "balanced_chance": {"translation": 0.05, "rotation": 0.1, "gripper": 0.5},
+             "retrieval_accuracy": 0.3, "retrieval_majority": 0.1}
+        if extra:
+            h["contrastive"] = {"L_a": {"excess_ratio": la}, "L_m": {"excess_ratio": la / 2}}
+        return {"heldout": h}
+
+    runs = {"lada": {**held(0.3, 0.6), "seed": 0}, "lada-s1": held(0.5, 0.8), "clip_rt": held(0.2, 0, extra=False)}
+    md = pretraining_markdown(runs, ("lada", "clip_rt"))
+    lada = next(line for line in md.splitlines() if line.startswith("| LaDA |"))
+    assert "| 2 |" in lada and "4.000 ± 1.414" in lada and "0.700 ± 0.141" in lada and "3.000 ± 0.000" in lada
+    clip = next(line for line in md.splitlines() if line.startswith("| CLIP-RT\\* |"))
+    assert "| 1 |" in clip and "2.000" in clip and "—" in clip        # CLIP-RT* has no L_a, L_m
+    assert "LaDA, rotation bal. acc. / chance: s0 3.000, s1 5.000" in md

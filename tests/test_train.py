@@ -304,6 +304,50 @@ def test_stages_train_from_frames_directories(tmp_path):
     assert again["heldout"] == f["heldout"] and again["train"]["L1"] == f["train"]["L1"]
 
 
+def test_a_seed_replica_trains_its_variant_with_its_seed_under_its_own_run_name(tmp_path, monkeypatch):
+    """`lada pretrain --variant no_aw-s3` and `lada finetune --variant no_aw-s3` (params runs): the
+    variant's objective and overrides, seed 3 in place of the top-level seed, and the run name on
+    every output (models/<stage>/no_aw-s3..., reports/metrics/<stage>@no_aw-s3...) and MLflow run,
+    tagged with the variant and seed that the UI groups by; a malformed run name fails first."""
+    import json
+    import os
+
+    import typer
+    import yaml
+    from mlflow import MlflowClient
+
+    from pipeline.stages import train as stage
+    from pipeline.tracking import _experiment_id
+    from train_fixtures import write_frames
+    write_frames(tmp_path / "frames", episodes=6, steps=5)
+    src = {"fixture": str(tmp_path / "frames")}
+    run = dict(batch_size=4, steps=1, eval_every=100, eval_batches=1, checkpoint_every=100, heldout_fraction=0.3,
+               optim={"warmup_steps": 1})
+    params = {"seed": 0, "model": {"chunk": 2}, "primitives": {},
+              "pretrain": dict(run, sources=src, shuffle_buffer=8, variants={"no_aw": {"fixed_weights": [0.3, 0.7]}}),
+              "finetune": dict(run, benchmarks={"fix": {"sources": src}}, freeze="text", augment={"enabled": False})}
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(typer.Exit):
+        stage.pretrain(variant="no_aw-sx", params=tmp_path / "params.yaml", out=None, metrics=None, curves=None,
+                       resume=False, log_every=100)
+    stage.pretrain(variant="no_aw-s3", params=tmp_path / "params.yaml", out=None, metrics=None, curves=None,
+                   resume=False, log_every=100)
+    pre = torch.load(tmp_path / "models/pretrain/no_aw-s3/model.pt", weights_only=True)
+    assert pre["config"]["seed"] == 3 and pre["config"]["variant"] == "no_aw"
+    assert json.loads((tmp_path / "reports/metrics/pretrain@no_aw-s3.json").read_text())["train"]["w_CL"] == 0.7
+    stage.finetune(variant="no_aw-s3", benchmark="fix", params=tmp_path / "params.yaml", pretrained=None, out=None,
+                   metrics=None, curves=None, resume=False, log_every=100)
+    ft = torch.load(tmp_path / "models/finetune/no_aw-s3-fix/model.pt", weights_only=True)
+    assert ft["config"]["seed"] == 3 and ft["config"]["pretrained"] == "models/pretrain/no_aw-s3/model.pt"
+    assert (tmp_path / "reports/metrics/finetune@no_aw-s3-fix.json").is_file()
+    uri = os.environ["MLFLOW_TRACKING_URI"]
+    runs = {r.info.run_name: r for r in MlflowClient(uri).search_runs([_experiment_id(uri)])}
+    for name in ("pretrain@no_aw-s3", "finetune@no_aw-s3-fix"):
+        assert (runs[name].data.tags["variant"], runs[name].data.tags["seed"]) == ("no_aw", "3")
+        assert runs[name].data.params["seed"] == "3"
+
+
 def test_finetune_stage_runs_several_benchmarks_in_one_process(tmp_path, monkeypatch):
     """`lada finetune --benchmark a,b` (the finetune_study@<v> stages): each benchmark is its own
     run with its own folder and metrics JSON, as if run alone; bad names fail before any training."""

@@ -291,3 +291,17 @@ def test_an_unknown_variant_is_a_one_line_error_naming_the_known_ones(bad):
     with pytest.raises(ValueError) as e:
         V.get_family("l2")
     assert "\n" not in str(e.value) and "known: l1, clip_rt" in str(e.value)
+
+
+def test_run_names_are_a_variant_or_its_seed_replica():
+    from lada.variants import VARIANT_NAMES, parse_run, run_name
+    for v in VARIANT_NAMES:
+        assert parse_run(v) == (v, None) and parse_run(run_name(v, 2)) == (v, 2) and run_name(v) == v
+    assert parse_run("no_scl-s10") == ("no_scl", 10)
+    for bad in ("lada-s", "lada-s01", "lada-sx", "lada-1", "nope-s1", "scratch", "-s1"):
+        with pytest.raises(ValueError, match="unknown run"):
+            parse_run(bad)
+    with pytest.raises(ValueError):
+        run_name("lada", -1)
+    with pytest.raises(ValueError, match="unknown variant"):
+        run_name("nope", 1)

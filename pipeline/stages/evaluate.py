@@ -99,6 +99,16 @@ def _parse_tasks(tasks: str) -> list[int]:
     return ids
 
 
+def _parse_run(name: str) -> tuple[str, int | None]:
+    """``--variant``'s run name -> (variant, the seed a replica names; None for a bare name).
+    ``scratch`` and names outside the registry pass through for :func:`check_request` to judge."""
+    from lada.variants import parse_run
+    try:
+        return parse_run(name)
+    except ValueError:
+        return name, None
+
+
 def check_checkpoint(path: Path) -> None:
     """Load the fine-tuned checkpoint and build its policy once, before any episode: a truncated,
     unreadable or non-fine-tuning checkpoint fails here (exit 2, the file and the problem in one line)."""
@@ -246,7 +256,8 @@ def eval(  # noqa: A001 -- the stage is called `lada eval`
     benchmark: str = typer.Option(..., help="libero | mimicgen"),
     checkpoint: Optional[Path] = typer.Option(None, help="fine-tuned checkpoint (models/finetune/<variant>-<benchmark>/model.pt)"),
     policy_url: Optional[str] = typer.Option(None, help="evaluate through a `lada serve-policy` server (ws://HOST:PORT) instead of --checkpoint"),
-    variant: str = typer.Option(..., help="variant id (lada, no_scl, no_aw, clip_rt): names the run and the table row"),
+    variant: str = typer.Option(..., help="variant id (lada, no_scl, no_aw, clip_rt), or a seed replica <variant>-s<seed> "
+                                          "(lada-s1): names the run; the variant names the table row"),
     suites: Optional[list[str]] = typer.Option(None, help="suites to evaluate (default: params eval.<benchmark>.suites)"),
     out: Path = typer.Option(..., help="folder for episodes.parquet, summary.json and videos/"),
     metrics: Optional[Path] = typer.Option(None, help="DVC metrics JSON (default reports/metrics/eval_<benchmark>@<variant>.json)"),
@@ -270,6 +281,7 @@ def eval(  # noqa: A001 -- the stage is called `lada eval`
     from pipeline.params import load_params, repo_root
 
     params = load_params() if (repo_root() / "params.yaml").exists() else {}
+    run_name, (variant, run_seed) = variant, _parse_run(variant)
     section = eval_section(params, benchmark, variant)
     if envs_per_worker is not None:
         section["envs_per_worker"] = envs_per_worker
@@ -277,14 +289,19 @@ def eval(  # noqa: A001 -- the stage is called `lada eval`
     perturbations = _perturbations(benchmark, perturb, section)
     n_trials = trials if trials is not None else section.get("trials")
     n_workers = workers if workers is not None else int(section.get("workers") or os.cpu_count() or 1)
-    metrics_path = metrics or _default_metrics(benchmark, variant, chosen, perturbations, out)
+    metrics_path = metrics or _default_metrics(benchmark, run_name, chosen, perturbations, out)
     stage = f"eval_{benchmark}"
     # task ids: one list for every suite, or {suite: [ids]}; None = every task
     task_ids = _parse_tasks(tasks) if tasks else section.get("tasks")
     if task_ids is not None and not isinstance(task_ids, dict):
         task_ids = {s: list(task_ids) for s in chosen}
     check_request(benchmark, variant, chosen, task_ids, n_trials, n_workers, params, checkpoint)
-    with tracking.stage_run(stage, variant, params, keys=[k for k in ("profile", "eval") if k in params]) as run:
+    seed = None if served is not None else train_seed(checkpoint)
+    if run_seed is not None and seed != run_seed:
+        _fail(f"--variant {run_name}: {checkpoint} was trained with seed {seed}, not {run_seed}")
+    tags = {"variant": variant, **({"seed": str(seed)} if seed is not None else {})}
+    with tracking.stage_run(stage, run_name, params, keys=[k for k in ("profile", "eval") if k in params],
+                            tags=tags) as run:
         from lada.fileio import atomic_write_json
         from lada.policy import checkpoint_inputs
         from lada.sim.base import get_suite
@@ -292,13 +309,13 @@ def eval(  # noqa: A001 -- the stage is called `lada eval`
         chosen_tasks = [t for s in chosen for t in get_suite(s)
                         if task_ids is None or t.task_id in task_ids.get(s, [])]
         summary = run_evaluation(policy_url or checkpoint, chosen_tasks, section, out, run, n_trials, n_workers, params)
-        result = {"benchmark": benchmark, "variant": variant,
+        result = {"benchmark": benchmark, "variant": variant, "run": run_name,
                   "checkpoint": str(checkpoint) if served is None else served["checkpoint"],
                   **({"policy_server": served} if served is not None else {}),
                   # what the policy read besides the instruction (the tables' notes name it)
                   "policy_inputs": list(served.get("inputs") or ("image",)) if served is not None
                   else list(checkpoint_inputs(checkpoint)),
-                  "train_seed": None if served is not None else train_seed(checkpoint),
+                  "train_seed": seed,
                   **provenance(params), "suites": chosen, "tasks": task_ids,
                   "trials_per_task": n_trials, "perturb": list(perturbations), **summary}
         # summary.json and the DVC metrics file are one record: both name the host they ran on.
@@ -306,7 +323,7 @@ def eval(  # noqa: A001 -- the stage is called `lada eval`
         result["host"] = host_info()
         atomic_write_json(out / "summary.json", result, default=str)
         run.log_metrics_json(metrics_path, result)
-    typer.echo(f"{stage}@{variant}: overall {result['overall']['success_rate']:.3f} "
+    typer.echo(f"{stage}@{run_name}: overall {result['overall']['success_rate']:.3f} "
                f"over {result['overall']['episodes']} episodes -> {metrics_path}")
 
 

@@ -49,6 +49,10 @@ def tables(
         from lada.report_generalization import write_generalization
         written += write_generalization(metrics, out)
         written.append(Rp.plot_mimicgen_multitask(metrics, figs / "mimicgen_multitask.png"))
+        written.append(_pretraining_table(metrics_dir, out, vs, written_by_dag))
+        from lada.report_seeds import plot_seeds   # Tables 1 and 3's rows over their training seeds
+        written.append(plot_seeds(Rp.measured_rows(metrics, "libero", Rp.R.LIBERO_SUITES, vs), figs / "libero_seeds.png",
+                                  "Table 1 over training seeds (LIBERO, ours, small-scale)"))
         by_stage: dict[str, dict[str, dict]] = {}
         for csv in csvs:
             by_stage.setdefault(csv.stem.split("@")[0], {})[csv.stem] = Rp.read_curve(csv)
@@ -59,6 +63,23 @@ def tables(
     if left_out:
         typer.echo(f"left out {len(left_out)} file(s) no stage of dvc.yaml writes: " + ", ".join(p.name for p in left_out))
     typer.echo(f"{len(metrics)} summaries -> " + ", ".join(str(p) for p in written))
+
+
+def _pretraining_table(metrics_dir: Path, out: Path, variants: tuple[str, ...], written_by_dag) -> Path:
+    """``<out>/tables/pretraining.md``: the pretraining diagnostics of every run (``pretrain@<run>.json``
+    that a stage writes) over each variant's seeds."""
+    import json
+
+    from lada.fileio import atomic_write
+    from lada.report_seeds import pretraining_markdown
+    runs = {}
+    for p in sorted(metrics_dir.glob("pretrain@*.json")) if metrics_dir.exists() else []:
+        if written_by_dag(p):
+            try:
+                runs[p.stem.split("@", 1)[1]] = json.loads(p.read_text())
+            except json.JSONDecodeError as e:
+                raise ValueError(f"metrics file {p} is not valid JSON: {e}") from None
+    return atomic_write(out / "tables" / "pretraining.md", pretraining_markdown(runs, variants))
 
 
 def _written_by_stages(root: Path):

@@ -6,7 +6,9 @@ overrides under ``pretrain.variants.<variant>``) and ``finetune`` (with per-benc
 ``finetune.benchmarks.<benchmark>``: ``sources``, ``chunk`` and any overrides). ``chunk``,
 ``freeze`` and ``inputs`` given in ``finetune`` or a benchmark override the ``model`` section for
 fine-tuning only (MimicGen's policies read the wrist frame and the robot state, as its protocol).
-The top-level ``seed`` (``$LADA_SEED`` overrides it) is every run's seed.
+The top-level ``seed`` (``$LADA_SEED`` overrides it) is every run's seed, but for a seed replica:
+``--variant <variant>-s<seed>`` (``lada-s1``, :func:`lada.variants.parse_run`) trains ``<variant>``
+with that seed, under that run name (its folders, metrics, curves and MLflow run).
 """
 
 from __future__ import annotations
@@ -53,6 +55,22 @@ def _seed(p: dict[str, Any]) -> dict[str, Any]:
     return {"seed": p["seed"]} if p.get("seed") is not None else {}
 
 
+def _run(name: str, p: dict[str, Any], allow_scratch: bool = False) -> tuple[str, dict[str, Any], dict[str, str]]:
+    """A run name (``lada``, ``lada-s1``; ``scratch`` where allowed) -> (its variant, the params as
+    the run sees them: a replica's seed in place of the top-level one, so its logged params and
+    params hash say what it trained with, and the MLflow tags that group a variant's seeds)."""
+    from lada.variants import parse_run
+    if allow_scratch and name == "scratch":
+        return name, p, {"variant": name}
+    try:
+        variant, seed = parse_run(name)
+    except ValueError as e:
+        _fail(str(e))
+    if seed is not None:
+        p = {**p, "seed": seed}
+    return variant, p, {"variant": variant, "seed": str(p.get("seed", ""))}
+
+
 def _printer(every: int, track: Any = None, total: int | None = None, label: str = "train"):
     """Print every N steps (and every held-out evaluation), with steps done of ``total``, the rate
     and the time left; send every step to MLflow."""
@@ -73,13 +91,15 @@ def _printer(every: int, track: Any = None, total: int | None = None, label: str
 
 
 @contextlib.contextmanager
-def _tracked(stage: str, item: str, params: dict[str, Any], keys: list[str], curves: Path) -> Iterator[Any]:
+def _tracked(stage: str, item: str, params: dict[str, Any], keys: list[str], curves: Path,
+             tags: dict[str, str] | None = None) -> Iterator[Any]:
     """One MLflow run per stage execution, on rank 0 only (other ranks compute, they do not log)."""
     if not _main_rank():
         yield None
         return
     from pipeline import tracking
-    with tracking.stage_run(stage, item, params, keys=[k for k in keys if k in params], curve_path=curves) as run:
+    with tracking.stage_run(stage, item, params, keys=[k for k in keys if k in params], curve_path=curves,
+                            tags=tags) as run:
         yield run
 
 
@@ -118,7 +138,7 @@ def _resume_mode(resume: bool, resume_auto: bool) -> bool | str:
 
 
 def pretrain(
-    variant: str = typer.Option("lada", help="lada | no_scl | no_aw | clip_rt"),
+    variant: str = typer.Option("lada", help="lada | no_scl | no_aw | clip_rt, or a seed replica <variant>-s<seed>"),
     params: Path = typer.Option(Path("params.yaml"), help="params file"),
     out: Optional[Path] = typer.Option(None, help="run folder (default models/pretrain/<variant>)"),
     metrics: Optional[Path] = typer.Option(None, help="metrics JSON (default reports/metrics/pretrain@<variant>.json; "
@@ -133,24 +153,27 @@ def pretrain(
     from lada.train import PretrainConfig
     from lada.train import pretrain as run
     mode = _resume_mode(resume, resume_auto)
-    p = _read(params)
+    name = variant
+    variant, p, tags = _run(name, _read(params))
     section = dict(p.get("pretrain") or {})
     overrides = (section.pop("variants", None) or {}).get(variant, {})
     with _config_errors(params, "pretrain", (f"pretrain.variants.{variant}", overrides)):
         cfg = PretrainConfig.from_dict({**section, **overrides, **_seed(p), "variant": variant,
                                         "model": p.get("model") or {}, "primitives": p.get("primitives") or {}})
-    out, metrics, curves = _outputs("pretrain", variant, Path("models/pretrain") / variant, out, metrics, curves)
-    with _tracked("pretrain", variant, p, ["seed", "model", "primitives", "pretrain"], curves) as tr:
-        result = run(cfg, out, log_fn=_printer(log_every, tr and tr.log_fn, cfg.steps, f"pretrain@{variant}"),
+    out, metrics, curves = _outputs("pretrain", name, Path("models/pretrain") / name, out, metrics, curves)
+    with _tracked("pretrain", name, p, ["seed", "model", "primitives", "pretrain"], curves, tags) as tr:
+        result = run(cfg, out, log_fn=_printer(log_every, tr and tr.log_fn, cfg.steps, f"pretrain@{name}"),
                      resume=mode)
+        result = {**result, "run": name, "variant": variant, "seed": cfg.seed}   # what the tables group by
         if tr is not None:
             tr.log_metrics_json(metrics, result)
-            tr.log_checkpoint(out / "model.pt", f"pretrain-{variant}", {"heldout": result.get("heldout")}, cfg.to_dict(),
+            tr.log_checkpoint(out / "model.pt", f"pretrain-{name}", {"heldout": result.get("heldout")}, cfg.to_dict(),
                               model_type="lada-pretrain", load=f"lada finetune --pretrained {out / 'model.pt'}")
 
 
 def finetune(
-    variant: str = typer.Option("lada", help="lada | no_scl | no_aw | clip_rt | scratch (no pretraining)"),
+    variant: str = typer.Option("lada", help="lada | no_scl | no_aw | clip_rt, a seed replica <variant>-s<seed> "
+                                             "(its pretraining and seed), or scratch (no pretraining)"),
     benchmark: str = typer.Option(..., help="a key of params finetune.benchmarks, or several joined by commas "
                                             "(run one after another in this process, one MLflow run each)"),
     params: Path = typer.Option(Path("params.yaml"), help="params file"),
@@ -169,7 +192,8 @@ def finetune(
     Several benchmarks share one process so that short runs (the studies' 50-step fine-tunes) do
     not each pay the interpreter, torch and MLflow start-up (~9 s a process on 2 cores)."""
     mode = _resume_mode(resume, resume_auto)
-    p = _read(params)
+    run_name = variant
+    variant, p, tags = _run(run_name, _read(params), allow_scratch=True)
     names = [b.strip() for b in benchmark.split(",") if b.strip()]
     known = sorted((p.get("finetune") or {}).get("benchmarks") or {})
     unknown = [b for b in names if b not in known]
@@ -177,9 +201,10 @@ def finetune(
         raise typer.BadParameter(f"benchmark(s) {unknown or benchmark!r} not in {params}: finetune.benchmarks has {known}")
     if len(names) > 1 and (out or metrics or curves):
         raise typer.BadParameter("--out, --metrics and --curves name one run: give them with a single --benchmark")
+    pretrained = None if variant == "scratch" else pretrained or Path("models/pretrain") / run_name / "model.pt"
     cfgs = [_finetune_config(p, params, variant, b, pretrained) for b in names]   # every config checked first
     for b, cfg in zip(names, cfgs):
-        _finetune_one(p, cfg, f"{variant}-{b}", out, metrics, curves, mode, log_every)
+        _finetune_one(p, cfg, f"{run_name}-{b}", out, metrics, curves, mode, log_every, tags)
 
 
 def _finetune_config(p: dict[str, Any], params_path: Path, variant: str, benchmark: str,
@@ -193,7 +218,7 @@ def _finetune_config(p: dict[str, Any], params_path: Path, variant: str, benchma
         for src in (section, bench):
             if key in src:
                 model[key] = src.pop(key)
-    ckpt = None if variant == "scratch" else str(pretrained or Path("models/pretrain") / variant / "model.pt")
+    ckpt = None if pretrained is None else str(pretrained)
     with _config_errors(params_path, "finetune", (f"finetune.benchmarks.{benchmark}", bench)):
         return FinetuneConfig.from_dict({**section, **bench, **_seed(p), "model": model,
                                          "primitives": p.get("primitives") or {}, "pretrained": ckpt,
@@ -201,10 +226,10 @@ def _finetune_config(p: dict[str, Any], params_path: Path, variant: str, benchma
 
 
 def _finetune_one(p: dict[str, Any], cfg: Any, name: str, out: Optional[Path], metrics: Optional[Path],
-                  curves: Optional[Path], resume: bool | str, log_every: int) -> None:
+                  curves: Optional[Path], resume: bool | str, log_every: int, tags: dict[str, str]) -> None:
     from lada.train import finetune as run
     out, metrics, curves = _outputs("finetune", name, Path("models/finetune") / name, out, metrics, curves)
-    with _tracked("finetune", name, p, ["seed", "model", "primitives", "finetune"], curves) as tr:
+    with _tracked("finetune", name, p, ["seed", "model", "primitives", "finetune"], curves, tags) as tr:
         result = run(cfg, out, log_fn=_printer(log_every, tr and tr.log_fn, cfg.steps, f"finetune@{name}"),
                      resume=resume)
         if tr is not None:
