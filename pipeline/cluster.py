@@ -225,14 +225,19 @@ def eval_episodes(checkpoint: str, benchmark: str, variant: str, out: str, suite
         workers = int(section.get("workers") or os.cpu_count() or 1)
     runner = task_runner(engine, address, workers)          # bad options fail before any episode
     ck = (root / checkpoint).resolve()
+    from pipeline.stages.evaluate import _parse_run
+    run_name, (variant, run_seed) = variant, _parse_run(variant)     # lada eval's run names: lada-s1 too
     chosen, task_ids, n_trials = _request(benchmark, variant, suites, tasks, trials, workers or 1, params, ck)
+    seed = train_seed(ck)
+    if run_seed is not None and seed != run_seed:
+        raise ValueError(f"variant {run_name}: {ck} was trained with seed {seed}, not {run_seed}")
     specs = [t for s in chosen for t in get_suite(s) if task_ids is None or t.task_id in task_ids.get(s, [])]
     shards = plan_shards(specs, list(range(n_trials)) if n_trials else None, shard_size)
     out_dir = (root / out).resolve()
     (out_dir / "shards").mkdir(parents=True, exist_ok=True)
     policy_id = policy_identity(functools.partial(load_policy, str(ck)))   # hashed once, not per shard
     proto = _protocol(params, benchmark, chosen, protocol)
-    logger.info("%s@%s: %d episodes in %d shards on %s%s", benchmark, variant,
+    logger.info("%s@%s: %d episodes in %d shards on %s%s", benchmark, run_name,
                 sum(len(s["inits"]) for s in shards), len(shards), engine, f" at {address}" if address else "")
 
     def run_all(run: Any) -> dict[str, Any]:
@@ -249,9 +254,9 @@ def eval_episodes(checkpoint: str, benchmark: str, variant: str, out: str, suite
             ran.setdefault(where, {"worker": where, "shards": 0, "episodes": 0})
             ran[where]["shards"] += 1
             ran[where]["episodes"] += len(res["records"])
-        result = {"benchmark": benchmark, "variant": variant, "checkpoint": str(checkpoint), **provenance(params),
-                  "suites": chosen, "tasks": task_ids, "trials_per_task": n_trials,
-                  "policy_inputs": list(checkpoint_inputs(ck)), "train_seed": train_seed(ck),
+        result = {"benchmark": benchmark, "variant": variant, "run": run_name, "checkpoint": str(checkpoint),
+                  **provenance(params), "suites": chosen, "tasks": task_ids, "trials_per_task": n_trials,
+                  "policy_inputs": list(checkpoint_inputs(ck)), "train_seed": seed,
                   **summarize(records, protocol=per_suite_protocol),
                   "engine": {"engine": engine, "address": address, "shards": len(shards), "ran_on": list(ran.values())}}
         outputs.write_metrics(out_dir / "summary.json", result)
@@ -265,12 +270,12 @@ def eval_episodes(checkpoint: str, benchmark: str, variant: str, out: str, suite
 
     if track:
         from pipeline import tracking
-        with tracking.stage_run(f"eval_{benchmark}", variant, params,
-                                keys=[k for k in ("profile", "eval") if k in params]) as run:
+        with tracking.stage_run(f"eval_{benchmark}", run_name, params, keys=[k for k in ("profile", "eval") if k in params],
+                                tags={"variant": variant, **({"seed": str(seed)} if seed is not None else {})}) as run:
             result = run_all(run)
     else:
         result = run_all(None)
-    logger.info("%s@%s: overall %.3f over %d episodes -> %s", benchmark, variant,
+    logger.info("%s@%s: overall %.3f over %d episodes -> %s", benchmark, run_name,
                 result["overall"]["success_rate"], result["overall"]["episodes"], out_dir)
     return result
 

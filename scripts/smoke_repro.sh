@@ -28,7 +28,7 @@ python scripts/check_reports.py "$work/repo"
 # and params give the same numbers bit for bit. With REPRO_CHECK=1, Table 1's learning chain runs a
 # second time from the same frames (its outputs removed; --no-run-cache, or DVC would restore them
 # instead of running), and every metric it reports must equal the first run's (wall-clock and
-# provenance keys aside). Opt-in until a run has measured it (.ci/run does not set it yet).
+# provenance keys aside). .ci/run sets it: 4/4 metrics files identical on 2026-12-25 (docs/measurements.md).
 if [ "${REPRO_CHECK:-0}" = 1 ]; then
   again=(features@libero_goal pretrain@lada finetune@lada-libero eval_libero@lada)
   cp -r reports/metrics "$work/metrics.first"

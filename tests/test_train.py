@@ -583,7 +583,9 @@ def test_training_stages_resume_an_interrupted_dvc_repro():
     root = Path(__file__).resolve().parents[1]
     stages = load_stages(root / "dvc.yaml", yaml.safe_load((root / "params.yaml").read_text()))
     training = {n: s for n, s in stages.items() if s.cmds[0].startswith(("lada pretrain", "lada finetune"))}
-    assert len([n for n in training if n.startswith("pretrain@")]) == 4 and len(training) >= 4 + 7 + 2
+    params = yaml.safe_load((root / "params.yaml").read_text())
+    assert len([n for n in training if n.startswith("pretrain@")]) == len(params["runs"]) == 12   # 4 variants x 3 seeds
+    assert len(training) >= 12 + 7 + 2
     for name, st in training.items():
         assert "--resume-auto" in st.cmds[0].split(), name
         runs = [o for o in st.outs if o.path.startswith("models/")]

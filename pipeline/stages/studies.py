@@ -66,9 +66,10 @@ def eval_generalization(
         unknown = [i for v in settings.values() for i in v if i not in by_instr]
         if unknown:
             raise typer.BadParameter(f"held-out instructions not in {g.get('suite')}: {unknown}")
-        # every bar x setting through one worker pool: the same init states, so bars and variants pair
-        plans = {f"{bar}/{setting}": (models / f"{variant}-{bench}" / "model.pt",
-                                      [by_instr[i] for i in instrs], out / variant / f"r{bar}" / setting)
+        # every bar x setting through one worker pool: the same init states, so bars and variants pair;
+        # episodes under <out>/<variant>/r<ratio>/<setting> and <out>/<variant>/control/<setting>
+        plans = {f"{bar}/{setting}": (models / f"{variant}-{bench}" / "model.pt", [by_instr[i] for i in instrs],
+                                      out / variant / (bar if bar == "control" else f"r{bar}") / setting)
                  for bar, bench in bars.items() for setting, instrs in settings.items()}
         summaries = run_evaluations(plans, section, run, g.get("trials"), int(section.get("workers") or 1), params)
         # each bar's overall block and its outcomes (episode key -> 0|1), which the figure pairs
