@@ -26,10 +26,12 @@ from lada import variants as V
 from lada.report_rows import MeasuredRow, Rate, _figure, _fmt_params, _md, _save, _source, pooled, rate_from_block
 from lada.stats import PairedDiff, paired_difference, paired_seed_bootstrap, seed_bootstrap
 
-SEED_NOTE = ("Rows over {seeds} training seeds pool the seeds' episodes: a cell's interval is a two-stage "
-             "cluster bootstrap (seeds with replacement, then each seed's episodes; 20000 replicates, "
-             "percentile 95 %), the paired column is taken within each seed on the same episodes and "
-             "pooled the same way; Per seed lists each seed's Avg. A row of one seed keeps Wilson's "
+SEED_NOTE = ("Rows over {seeds} training seeds pool the seeds' episodes, and their intervals replace Wilson's "
+             "and Newcombe's: a cell's is a two-stage cluster bootstrap (seeds with replacement, then each "
+             "seed's episodes; 20000 replicates, percentile 95 %), the paired column is taken within each "
+             "seed on the same episodes and pooled the same way; each is widened where needed to contain "
+             "the episodes-only interval (Wilson's, Newcombe's), which a bootstrap of all-equal outcomes "
+             "collapses to a point. Per seed lists each seed's Avg. A row of one seed keeps Wilson's "
              "interval, which counts that one model's episodes only.")
 
 
@@ -65,10 +67,13 @@ def seed_rate(per_seed: Sequence[Mapping[str, int]]) -> Any:
     if not outcomes:
         return None
     k, n = int(sum(o.sum() for o in outcomes)), int(sum(len(o) for o in outcomes))
+    wilson = Rate.of(k, n)
     if len(outcomes) == 1:
-        return Rate.of(k, n)
+        return wilson
     b = seed_bootstrap(outcomes)
-    return Rate(k, n, b.estimate, b.lo, b.hi)
+    # never narrower than the episodes-only interval: where every episode has one outcome (0/63) the
+    # bootstrap's replicates all agree and its interval collapses to a point
+    return Rate(k, n, b.estimate, min(b.lo, wilson.lo), max(b.hi, wilson.hi))
 
 
 def seeded_rows(metrics: Iterable[Mapping[str, Any]], benchmark: str, suites: Sequence[str],
@@ -111,7 +116,11 @@ def with_seed_pairs(rows: Sequence[Any], reference: str = V.REFERENCE_VARIANT) -
             elif common:
                 b = paired_seed_bootstrap([ref.seed_episodes[s] for s in common], [r.seed_episodes[s] for s in common])
                 unpaired = sum(len(set(ref.seed_episodes[s]) ^ set(r.seed_episodes[s])) for s in common)
-                r = dataclasses.replace(r, paired=PairedDiff(b.estimate, b.lo, b.hi, b.episodes, unpaired),
+                # as seed_rate: at least Newcombe's interval over the pooled pairs (keys made unique per seed)
+                nc = paired_difference({f"{s}|{e}": x for s in common for e, x in ref.seed_episodes[s].items()},
+                                       {f"{s}|{e}": x for s in common for e, x in r.seed_episodes[s].items()})
+                r = dataclasses.replace(r, paired=PairedDiff(b.estimate, min(b.lo, nc.lo), max(b.hi, nc.hi),
+                                                             b.episodes, unpaired),
                                         paired_per_seed=tuple(zip(common, b.per_seed)))
         out.append(r)
     return out

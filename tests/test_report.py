@@ -451,3 +451,21 @@ def test_pretraining_table_gives_mean_and_spread_over_each_variants_seeds():
     clip = next(line for line in md.splitlines() if line.startswith("| CLIP-RT\\* |"))
     assert "| 1 |" in clip and "2.000" in clip and "—" in clip        # CLIP-RT* has no L_a, L_m
     assert "LaDA, rotation bal. acc. / chance: s0 3.000, s1 5.000" in md
+
+
+def test_a_seeded_interval_never_collapses_below_the_episodes_only_one():
+    """0/63 over three seeds: every bootstrap replicate is 0, so its interval is a point; the
+    reported one keeps at least Wilson's over the 63 episodes (and the paired column Newcombe's)."""
+    from lada import report as Rp
+    suites = Rp.R.LIBERO_SUITES
+
+    def summary(variant, seed, win):
+        eps = {f"{s}/0/{i}": int(win and i == 0) for s in suites for i in range(5)}
+        return {"benchmark": "libero", "variant": variant, "train_seed": seed, "episodes": eps,
+                "per_suite": {s: {"episodes": 5, "successes": int(win)} for s in suites}}
+
+    rows = Rp.measured_rows([summary("lada", s, False) for s in range(3)] + [summary("no_scl", s, False) for s in range(3)],
+                            "libero", suites, ("lada", "no_scl"))
+    wilson = Rp.Rate.of(0, 60)
+    assert rows[0].avg.pct == 0.0 and rows[0].avg.hi == pytest.approx(wilson.hi) and wilson.hi > 5
+    assert rows[1].paired.diff == 0.0 and rows[1].paired.lo < -4 and rows[1].paired.hi > 4
