@@ -60,15 +60,18 @@ def check_names(variants: list[str], benchmarks: list[str], params: dict[str, An
         raise ValueError(f"unknown benchmark(s) {bad}; known: {known}")
 
 
-def stage_names(variants: list[str], benchmarks: list[str], params: dict[str, Any] | None = None) -> list[str]:
+def stage_names(variants: list[str], benchmarks: list[str], params: dict[str, Any] | None = None,
+                runs: list[str] | None = None) -> list[str]:
     """The stages an ablation sweep runs, named as ``dvc.yaml``'s foreach expands them: for each
     variant ``pretrain@v``, and for each benchmark that evaluates it ``finetune@v-b`` and ``eval_b@v``.
     A benchmark evaluates the variants of params ``<benchmark>_variants`` where that key exists
     (the default profile: ``mimicgen_variants``), else every variant. LIBERO (Table 1) evaluates
     each variant's seed replicas too: the runs of params ``runs`` of a chosen variant
-    (``lada-s1``: ``pretrain@lada-s1 -> finetune@lada-s1-libero -> eval_libero@lada-s1``)."""
+    (``lada-s1``: ``pretrain@lada-s1 -> finetune@lada-s1-libero -> eval_libero@lada-s1``); ``runs``
+    gives that list where ``params`` is not given (variants asked for by name)."""
     params = params or {}
-    replicas = [r for r in params.get("runs") or [] if r not in variants and parse_run(r)[0] in variants]
+    listed = params.get("runs") if runs is None else runs
+    replicas = [r for r in listed or [] if r not in variants and parse_run(r)[0] in variants]
     names = [f"pretrain@{v}" for v in [*variants, *replicas]]
     pairs = [(v, b) for b in benchmarks for v in variants if v in (params.get(f"{b}_variants") or variants)]
     pairs += [(r, b) for b in benchmarks if b == SEEDED_BENCHMARK for r in replicas]
@@ -177,7 +180,8 @@ def ablations(variants: list[str] | None = None, benchmarks: list[str] | None = 
     check_names(variants, benchmarks, params)
     stages = load_stages(root / "dvc.yaml", params)
     # variants asked for by name run on every benchmark asked for; the default sweep is the DAG's own
-    names = stage_names(variants, benchmarks, None if asked else params)
+    # (and, on LIBERO, their seed replicas of params runs: Tables 1 and 3 pool a variant's seeds)
+    names = stage_names(variants, benchmarks, None if asked else params, runs=params.get("runs"))
     missing = [n for n in names if n not in stages]
     if missing:
         raise KeyError(f"{root / 'dvc.yaml'} has no stage(s) {missing} (params finetune_runs and "

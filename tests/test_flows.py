@@ -250,6 +250,10 @@ def test_real_dvc_yaml_defines_every_stage_of_the_default_ablation_sweep():
     assert upstream(stages, "mimicgen_multitask@clip_rt") == {"finetune_study@clip_rt", "eval_mimicgen@clip_rt"}
     # naming a variant the DAG does not evaluate on MimicGen plans a stage that does not exist: the flow refuses it
     assert "eval_mimicgen@no_aw" in stage_names(["no_aw"], ["mimicgen"]) and "eval_mimicgen@no_aw" not in stages
+    # a variant asked for by name brings its seed replicas on LIBERO, every one a stage of the DAG
+    asked = stage_names(["no_aw"], ["libero", "mimicgen"], None, runs=params["runs"])
+    assert {"eval_libero@no_aw-s1", "eval_libero@no_aw-s2", "eval_mimicgen@no_aw"} <= set(asked)
+    assert [n for n in asked if n not in stages and "mimicgen" not in n] == []
 
 
 @pytest.mark.parametrize("overlay", [None, "params/paper.yaml", "params/smoke.yaml", "params/twin.yaml"])
