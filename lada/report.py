@@ -37,15 +37,17 @@ from lada.report_seeds import SEED_NOTE, seed_counts, seeded_rows, seeds_text
 DEFAULT_VARIANTS = VARIANT_NAMES          # the registry's (lada.variants), in its order
 
 
-def load_metrics(metrics_dir: str | os.PathLike[str]) -> list[dict[str, Any]]:
-    """Every ``*.json`` under ``metrics_dir`` that carries a ``benchmark`` key (others are skipped)."""
+def load_metrics(metrics_dir: str | os.PathLike[str], pattern: str = "**/*.json",
+                 key: str | None = "benchmark") -> list[dict[str, Any]]:
+    """Every JSON object under ``metrics_dir`` matching ``pattern`` that carries ``key`` (others are
+    skipped; ``key=None``: every object, e.g. ``pretrain@*.json``), each with ``_file`` added."""
     out = []
-    for p in sorted(Path(metrics_dir).glob("**/*.json")):
+    for p in sorted(Path(metrics_dir).glob(pattern)):
         try:
             d = json.loads(p.read_text())
         except json.JSONDecodeError as e:
             raise ValueError(f"metrics file {p} is not valid JSON: {e}") from None
-        if isinstance(d, dict) and "benchmark" in d:
+        if isinstance(d, dict) and (key is None or key in d):
             out.append({**d, "_file": str(p)})
     return out
 
@@ -144,9 +146,9 @@ def _notes(spec: TableSpec, rows: Sequence[MeasuredRow]) -> list[str]:
         notes.append("Observations each measured policy read besides the instruction: " + "; ".join(
             f"{m}: {', '.join(i)}" for m, i in reads.items()) + " (image = agentview; the paper's LaDA reads "
             "the agentview frame only, MimicGen's protocol gives wrist_image and state too).")
-    many = [n for n in seed_counts(rows) if n > 1]
-    if many:
-        notes.append(SEED_NOTE.format(seeds=", ".join(map(str, seed_counts(rows)))))
+    counts = seed_counts(rows)
+    if any(n > 1 for n in counts):
+        notes.append(SEED_NOTE.format(seeds=", ".join(map(str, counts))))
     if any(r is None for row in rows for r in row.values):
         notes.append(f"{DASH} = not measured (no evaluation result for that variant/column); never read it as 0.")
     return notes

@@ -86,15 +86,15 @@ def seeded_rows(metrics: Iterable[Mapping[str, Any]], benchmark: str, suites: Se
         seeds = found.get(v) or {}
         order = _order(seeds)
         first = seeds[order[0]] if order else None
+        eps = {s: e for s in order if (e := episodes_of(seeds[s], suites))}     # seeds with episodes
         if len(order) <= 1:           # one model: the evaluator's own blocks (Wilson per column)
             per = (first or {}).get("per_suite", (first or {}).get("suite", {}))
             vals = tuple(rate_from_block(per.get(s), f"{(first or {}).get('_file', benchmark)}:{s}") for s in suites)
-            avg = pooled(vals)
+            avg, per_seed = pooled(vals), ()
         else:
             vals = tuple(seed_rate([episodes_of(seeds[s], [col]) for s in order]) for col in suites)
-            avg = seed_rate([episodes_of(seeds[s], suites) for s in order]) if all(vals) else None
-        per_seed = tuple((s, seed_rate([episodes_of(seeds[s], suites)])) for s in order) if len(order) > 1 else ()
-        eps = {s: e for s in order if (e := episodes_of(seeds[s], suites))}     # seeds with episodes
+            avg = seed_rate([eps.get(s, {}) for s in order]) if all(vals) else None
+            per_seed = tuple((s, seed_rate([eps.get(s, {})])) for s in order)
         inputs = (first or {}).get("policy_inputs")
         rows.append(MeasuredRow(v, V.label(v), _source(first), vals, avg, _fmt_params((first or {}).get("n_params")),
                                 eps.get(order[0]) if order else None, inputs=tuple(inputs) if inputs else None,

@@ -68,17 +68,11 @@ def tables(
 def _pretraining_table(metrics_dir: Path, out: Path, variants: tuple[str, ...], written_by_dag) -> Path:
     """``<out>/tables/pretraining.md``: the pretraining diagnostics of every run (``pretrain@<run>.json``
     that a stage writes) over each variant's seeds."""
-    import json
-
     from lada.fileio import atomic_write
+    from lada.report import load_metrics
     from lada.report_seeds import pretraining_markdown
-    runs = {}
-    for p in sorted(metrics_dir.glob("pretrain@*.json")) if metrics_dir.exists() else []:
-        if written_by_dag(p):
-            try:
-                runs[p.stem.split("@", 1)[1]] = json.loads(p.read_text())
-            except json.JSONDecodeError as e:
-                raise ValueError(f"metrics file {p} is not valid JSON: {e}") from None
+    found = load_metrics(metrics_dir, "pretrain@*.json", key=None) if metrics_dir.exists() else []
+    runs = {Path(m["_file"]).stem.split("@", 1)[1]: m for m in found if written_by_dag(Path(m["_file"]))}
     return atomic_write(out / "tables" / "pretraining.md", pretraining_markdown(runs, variants))
 
 
