@@ -215,7 +215,7 @@ def eval_episodes(checkpoint: str, benchmark: str, variant: str, out: str, suite
     from lada.sim.rollout import KEY, policy_identity, summarize, write_records
     from pipeline import outputs
     from pipeline.params import load_params
-    from pipeline.stages.evaluate import provenance, train_seed
+    from pipeline.stages.evaluate import _parse_run, provenance, replica
 
     logger = _logger()
     root = Path(project_dir).resolve()
@@ -225,12 +225,9 @@ def eval_episodes(checkpoint: str, benchmark: str, variant: str, out: str, suite
         workers = int(section.get("workers") or os.cpu_count() or 1)
     runner = task_runner(engine, address, workers)          # bad options fail before any episode
     ck = (root / checkpoint).resolve()
-    from pipeline.stages.evaluate import _parse_run
-    run_name, (variant, run_seed) = variant, _parse_run(variant)     # lada eval's run names: lada-s1 too
+    run_name, variant = variant, _parse_run(variant)[0]     # lada eval's run names: lada-s1 too
     chosen, task_ids, n_trials = _request(benchmark, variant, suites, tasks, trials, workers or 1, params, ck)
-    seed = train_seed(ck)
-    if run_seed is not None and seed != run_seed:
-        raise ValueError(f"variant {run_name}: {ck} was trained with seed {seed}, not {run_seed}")
+    variant, seed, tags = replica(run_name, ck)              # after _request: a missing file is its error
     specs = [t for s in chosen for t in get_suite(s) if task_ids is None or t.task_id in task_ids.get(s, [])]
     shards = plan_shards(specs, list(range(n_trials)) if n_trials else None, shard_size)
     out_dir = (root / out).resolve()
@@ -271,7 +268,7 @@ def eval_episodes(checkpoint: str, benchmark: str, variant: str, out: str, suite
     if track:
         from pipeline import tracking
         with tracking.stage_run(f"eval_{benchmark}", run_name, params, keys=[k for k in ("profile", "eval") if k in params],
-                                tags={"variant": variant, **({"seed": str(seed)} if seed is not None else {})}) as run:
+                                tags=tags) as run:
             result = run_all(run)
     else:
         result = run_all(None)

@@ -165,9 +165,11 @@ def ablations(variants: list[str] | None = None, benchmarks: list[str] | None = 
     variants / benchmarks: default ``params.yaml``'s ``variants`` / ``benchmarks`` (else all four
     variants and both benchmarks); with the default variants a benchmark runs only those of params
     ``<benchmark>_variants`` where given (as ``dvc.yaml`` does), with named variants every pair
-    must be a stage of ``dvc.yaml``. seeds: extra seeds run first with ``LADA_SEED=<seed>`` (recorded
-    in MLflow and copied to ``reports/seeds/<seed>/``, not committed); the params seed runs last and
-    is the one DVC records. params_file: an overlay (e.g. ``params/paper.yaml``) passed to the stages
+    must be a stage of ``dvc.yaml``. The seeds that Tables 1 and 3 pool are the DAG's own replicas
+    (params ``runs``: ``<variant>-s<k>``, committed like any stage); seeds: further, exploratory
+    seeds of the whole plan, run first with ``LADA_SEED=<seed>`` (recorded in MLflow and copied to
+    ``reports/seeds/<seed>/``, never committed nor read by the tables); the params seed runs last
+    and is the one DVC records. params_file: an overlay (e.g. ``params/paper.yaml``) passed to the stages
     as ``LADA_PARAMS_OVERLAY``; its results are not ``dvc commit``-ed (dvc.lock records params.yaml). force: run stages even if ``dvc status`` says they are up to date.
     Returns ``{"ran": [...], "skipped": [...], "committed": [...]}``.
     """

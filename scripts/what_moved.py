@@ -52,6 +52,29 @@ def fingers(env) -> np.ndarray:
     return np.array(env.sim.data.site_xpos[site])
 
 
+def episode_rows(env, policy, task, inits: list[int], proto) -> list[dict]:
+    """One row an episode of ``policy`` on ``task`` from each of ``inits``, through the evaluator's
+    episode loop: its success and steps, the object displaced most (None below MOVED_M) and by how
+    much, whether that object ends lifted, and the object nearest the fingers at the end."""
+    from lada.sim.episode import run_episode
+    rows = []
+    wait = np.asarray(proto.wait_action, dtype=np.float64)
+    for i in inits:
+        env.reset(i)                 # the episode's own start: its no-op steps, in which objects settle
+        for _ in range(proto.num_wait_steps):   # onto the table (init states hold them ~7 cm above it)
+            env.step(wait)
+        start = positions(env)       # run_episode resets and waits again: the same state
+        rec = run_episode(env, policy, task, i, proto)
+        end, tip = positions(env), fingers(env)
+        moved = {n: float(np.linalg.norm(end[n] - start[n])) for n in start}
+        top = max(moved, key=moved.get)
+        near = min(end, key=lambda n: float(np.linalg.norm(end[n] - tip)))
+        rows.append({"init": i, "success": bool(rec["success"]), "steps": int(rec["steps"]),
+                     "moved_most": top if moved[top] >= MOVED_M else None, "moved_m": round(moved[top], 3),
+                     "lifted": bool(end[top][2] - start[top][2] > LIFTED_M), "nearest_fingers": near})
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", required=True)
@@ -64,7 +87,7 @@ def main() -> None:
 
     from lada.policy import load_policy
     from lada.sim.base import get_suite
-    from lada.sim.episode import protocol_for, run_episode
+    from lada.sim.episode import protocol_for
     from pipeline.params import image_size, load_params, render_options
 
     tasks = [t for t in get_suite(a.suite) if t.instruction == a.instruction]
@@ -82,22 +105,9 @@ def main() -> None:
     env = make_env(task, image_size=proto.image_size, camera=proto.camera, wrist=proto.wrist,
                    reflections=proto.reflections, multisample=proto.multisample, meshes=proto.meshes)
     rows = []
-    wait = np.asarray(proto.wait_action, dtype=np.float64)
     for i in _inits(a.inits):
-        env.reset(i)                 # the episode's own start: its no-op steps, in which objects settle
-        for _ in range(proto.num_wait_steps):   # onto the table (init states hold them ~7 cm above it)
-            env.step(wait)
-        start = positions(env)       # run_episode resets and waits again: the same state
-        rec = run_episode(env, policy, task, i, proto)
-        end, tip = positions(env), fingers(env)
-        moved = {n: float(np.linalg.norm(end[n] - start[n])) for n in start}
-        top = max(moved, key=moved.get)
-        near = min(end, key=lambda n: float(np.linalg.norm(end[n] - tip)))
-        row = {"init": i, "success": bool(rec["success"]), "steps": int(rec["steps"]),
-               "moved_most": top if moved[top] >= MOVED_M else None, "moved_m": round(moved[top], 3),
-               "lifted": bool(end[top][2] - start[top][2] > LIFTED_M), "nearest_fingers": near}
-        rows.append(row)
-        print(json.dumps(row), flush=True)
+        rows += episode_rows(env, policy, task, [i], proto)
+        print(json.dumps(rows[-1]), flush=True)
     env.close()
     counts = collections.Counter(r["moved_most"] for r in rows)
     print(f"{a.instruction!r}, {len(rows)} episodes, {sum(r['success'] for r in rows)} successes; "

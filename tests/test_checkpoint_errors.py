@@ -118,6 +118,18 @@ def test_eval_with_good_arguments_and_checkpoint_gets_to_the_run(finetuned, eval
     assert isinstance(r.exception, _NoRun), (r.output, r.exception)
 
 
+def test_replica_names_match_the_checkpoints_seed_for_both_evaluators(finetuned):
+    """pipeline.stages.evaluate.replica, which `lada eval` and the cluster evaluator share: a
+    bare name or the seed's own replica passes with the seed's tag; another seed's name fails
+    naming the run, the file and both seeds; a served policy (no file) has no seed tag."""
+    from pipeline.stages.evaluate import replica
+    assert replica("lada", finetuned) == ("lada", 0, {"variant": "lada", "seed": "0"})
+    assert replica("no_scl-s0", finetuned) == ("no_scl", 0, {"variant": "no_scl", "seed": "0"})
+    assert replica("clip_rt", None) == ("clip_rt", None, {"variant": "clip_rt"})
+    with pytest.raises(ValueError, match=r"--variant lada-s2: .*model\.pt was trained with seed 0, not 2"):
+        replica("lada-s2", finetuned)
+
+
 @pytest.mark.parametrize("command", [
     ["serve-policy", "--port", "0", "--checkpoint"],
     ["embeddings", "--frames", ".", "--checkpoint"],

@@ -211,6 +211,21 @@ def test_decode_resize_gives_pils_pixels_for_every_format(mode, fmt):
         decode_resize(b"\xff\xd8 not a jpeg", 64)
 
 
+def test_instruction_ratios_let_the_more_specific_rule_win():
+    """FinetuneConfig.instruction_ratios, the table the dataset samples by: a uniform task_ratio,
+    then a source's ratio, then a named instruction's, then an exclusion (0); all at 1: None."""
+    from lada.train import FinetuneConfig
+    frames = {"a": ["a1", "a2"], "b": ["b1"]}
+    of = lambda srcs: [i for name in srcs for i in frames[name]]      # noqa: E731
+    cfg = lambda **kw: FinetuneConfig(sources={"a": "A", "b": "B"}, **kw)   # noqa: E731
+    assert cfg().instruction_ratios(of) is None
+    assert cfg(task_ratio=0.5).instruction_ratios(of) == {"a1": 0.5, "a2": 0.5, "b1": 0.5}
+    assert cfg(task_ratio=0.5, source_ratio={"a": 0.2}).instruction_ratios(of) == {"a1": 0.2, "a2": 0.2, "b1": 0.5}
+    got = cfg(task_ratio={"a2": 1.0}, source_ratio={"a": 0.2}, exclude_instructions=["b1"]).instruction_ratios(of)
+    assert got == {"a1": 0.2, "a2": 1.0, "b1": 0.0}
+    assert cfg(task_ratio={}).instruction_ratios(of) == {}
+
+
 def test_source_ratio_scales_a_sources_other_instructions_and_exclusions_drop_theirs(sources):
     """The generalization study's data ratio (FinetuneConfig.source_ratio): each instruction of the
     named source that task_ratio does not name keeps round(r * n) of its episodes; task_ratio's own

@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 from lada import variants as _variants
 
@@ -299,6 +299,25 @@ class FinetuneConfig(RunConfig):
     def spec(self) -> Any:
         from lada.primitives import PrimitiveSpec
         return PrimitiveSpec.from_params(dict(self.primitives))
+
+    def instruction_ratios(self, instructions_of: Callable[[Mapping[str, str]], list[str]]) -> dict[str, float] | None:
+        """instruction -> the fraction of its demonstrations trained on (None: all of every one).
+        Later rules win: a uniform ``task_ratio`` (each instruction of ``sources``), then
+        ``source_ratio`` (each instruction of that source), then ``task_ratio``'s named
+        instructions, then ``exclude_instructions`` (0). ``instructions_of(sources)`` lists the
+        instructions in the given sources' frames (lada.train.finetuning reads their Parquet)."""
+        named = self.task_ratio if isinstance(self.task_ratio, dict) else {}
+        ratio: dict[str, float] | None = dict(named) if isinstance(self.task_ratio, dict) else None
+        if not isinstance(self.task_ratio, dict) and self.task_ratio != 1:
+            ratio = {i: float(self.task_ratio) for i in instructions_of(self.sources)}
+        if self.source_ratio:
+            ratio = {**(ratio or {}), **{i: float(r) for name, r in sorted(self.source_ratio.items())
+                                         for i in instructions_of({name: self.sources[name]})}}
+        if named:
+            ratio = {**(ratio or {}), **named}
+        if self.exclude_instructions:
+            ratio = {**(ratio or {}), **{i: 0.0 for i in self.exclude_instructions}}
+        return ratio
 
 
 _NESTED: dict[tuple[str, str], type] = {}

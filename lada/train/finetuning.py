@@ -119,17 +119,8 @@ def build_datasets(cfg: FinetuneConfig, image_size: int, info: D.DistInfo, featu
     if not cfg.sources:
         raise ValueError("fine-tuning needs data: give cfg.sources (name -> frames dir) or train_data")
     from lada.data.frames import FinetuneDataset
-    ratio = cfg.task_ratio if isinstance(cfg.task_ratio, dict) else (
-        None if cfg.task_ratio == 1 else {i: float(cfg.task_ratio) for i in _instructions(cfg.sources)})
-    if cfg.source_ratio:            # a source's other instructions at its ratio; task_ratio's entries win
-        named = dict(ratio or {})
-        ratio = {i: float(r) for name, r in sorted(cfg.source_ratio.items())
-                 for i in _instructions({name: cfg.sources[name]})}
-        ratio.update(named)
-    if cfg.exclude_instructions:
-        ratio = {**(ratio or {}), **{i: 0.0 for i in cfg.exclude_instructions}}
     common = dict(sources=dict(cfg.sources), image_size=image_size, chunk=cfg.model.chunk, seed=cfg.seed,
-                  heldout_fraction=cfg.heldout_fraction, task_ratio=ratio, rank=info.rank, world_size=info.world_size,
+                  heldout_fraction=cfg.heldout_fraction, task_ratio=cfg.instruction_ratios(_instructions), rank=info.rank, world_size=info.world_size,
                   instructions=list(cfg.instructions) if cfg.instructions else None, features=features,
                   inputs=tuple(inputs), state_dim=cfg.model.state_dim)
     return FinetuneDataset(split="train", decode_cache_mb=cfg.decode_cache_mb, **common), FinetuneDataset(split="heldout", **common)

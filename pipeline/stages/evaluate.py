@@ -109,6 +109,19 @@ def _parse_run(name: str) -> tuple[str, int | None]:
         return name, None
 
 
+def replica(run_name: str, checkpoint: Path | None) -> tuple[str, int | None, dict[str, str]]:
+    """A stage's run name and the checkpoint it evaluates (None: a served policy, whose seed the
+    stage cannot read) -> (variant, the checkpoint's training seed, the stage run's tags). A seed
+    replica's name (``<variant>-s<k>``) must match its checkpoint's seed: ValueError naming both
+    otherwise, so a mislabelled model never enters a seed's row. ``lada eval`` and the cluster
+    evaluator (pipeline.cluster) both judge it here."""
+    variant, run_seed = _parse_run(run_name)
+    seed = None if checkpoint is None else train_seed(checkpoint)
+    if run_seed is not None and seed != run_seed:
+        raise ValueError(f"--variant {run_name}: {checkpoint} was trained with seed {seed}, not {run_seed}")
+    return variant, seed, {"variant": variant, **({"seed": str(seed)} if seed is not None else {})}
+
+
 def check_checkpoint(path: Path) -> None:
     """Load the fine-tuned checkpoint and build its policy once, before any episode: a truncated,
     unreadable or non-fine-tuning checkpoint fails here (exit 2, the file and the problem in one line)."""
@@ -281,7 +294,7 @@ def eval(  # noqa: A001 -- the stage is called `lada eval`
     from pipeline.params import load_params, repo_root
 
     params = load_params() if (repo_root() / "params.yaml").exists() else {}
-    run_name, (variant, run_seed) = variant, _parse_run(variant)
+    run_name, variant = variant, _parse_run(variant)[0]
     section = eval_section(params, benchmark, variant)
     if envs_per_worker is not None:
         section["envs_per_worker"] = envs_per_worker
@@ -296,13 +309,12 @@ def eval(  # noqa: A001 -- the stage is called `lada eval`
     if task_ids is not None and not isinstance(task_ids, dict):
         task_ids = {s: list(task_ids) for s in chosen}
     check_request(benchmark, variant, chosen, task_ids, n_trials, n_workers, params, checkpoint)
-    seed = None if served is not None else train_seed(checkpoint)
-    if run_seed is not None and seed != run_seed:
-        _fail(f"--variant {run_name}: {checkpoint} was trained with seed {seed}, not {run_seed}")
-    tags = {"variant": variant, **({"seed": str(seed)} if seed is not None else {})}
+    try:
+        variant, seed, tags = replica(run_name, None if served is not None else checkpoint)
+    except ValueError as e:
+        _fail(str(e))
     with tracking.stage_run(stage, run_name, params, keys=[k for k in ("profile", "eval") if k in params],
                             tags=tags) as run:
-        from lada.fileio import atomic_write_json
         from lada.policy import checkpoint_inputs
         from lada.sim.base import get_suite
 
@@ -320,8 +332,9 @@ def eval(  # noqa: A001 -- the stage is called `lada eval`
                   "trials_per_task": n_trials, "perturb": list(perturbations), **summary}
         # summary.json and the DVC metrics file are one record: both name the host they ran on.
         from lada.hostinfo import host_info
+        from pipeline.outputs import write_metrics
         result["host"] = host_info()
-        atomic_write_json(out / "summary.json", result, default=str)
+        write_metrics(out / "summary.json", result)
         run.log_metrics_json(metrics_path, result)
     typer.echo(f"{stage}@{run_name}: overall {result['overall']['success_rate']:.3f} "
                f"over {result['overall']['episodes']} episodes -> {metrics_path}")
