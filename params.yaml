@@ -166,7 +166,9 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
     mimicgen:                    # multi-task over the nine MimicGen variants
       chunk: 4
       inputs: [image, wrist_image, state]   # Phoenix's protocol: both cameras and the robot state
-      steps: 800
+      steps: 8000                # nine variants in one model, on cached features (~10 ms a step). 800
+                                 # steps: Stack_D0 0/20, held-out L1 ratio 0.47; 8000: 3/20 on the same
+                                 # 20 episodes, 0.37 (docs/measurements.md, issue 40)
       sources:
         Coffee_D0: data/labelled/Coffee_D0
         Coffee_D1: data/labelled/Coffee_D1
