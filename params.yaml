@@ -53,13 +53,14 @@ demos:                           # `lada demos` per corpus: scripted experts, re
     # share one scene; libero_spatial's differ only in which black bowl). All six scored 1.00 for the
     # experts on the 50 official init states (docs/experts.md). With the random-init tiny towers
     # this failed (few demonstrations of many tasks: every rollout failed); issue 38 gives it the
-    # pretrained, frozen towers
-    libero_spatial: {tasks: "0,2,3", per_task: 20, views: image}   # bowl between plate and ramekin / table centre / on the cookie box
-    libero_object: {tasks: "0,1,2", per_task: 20, views: image}    # alphabet soup / cream cheese / salad dressing into the basket
-    libero_goal: {tasks: "1,2,4,5,9", per_task: 20, views: image}  # 1, 4, 9: Table 1 (bowl on the stove, bowl on top of the
+    # pretrained, frozen towers. Both cameras: Table 1's LaDA with the wrist view 56/84 against
+    # 40/84 on the same pretraining, recordings and episodes (docs/measurements.md, issue 38)
+    libero_spatial: {tasks: "0,2,3", per_task: 20, views: "image,wrist_image"} # bowl between plate and ramekin / table centre / on the cookie box
+    libero_object: {tasks: "0,1,2", per_task: 20, views: "image,wrist_image"} # alphabet soup / cream cheese / salad dressing into the basket
+    libero_goal: {tasks: "1,2,4,5,9", per_task: 20, views: "image,wrist_image"} # 1, 4, 9: Table 1 (bowl on the stove, bowl on top of the
                                                      # cabinet, wine bottle on the rack); 2 and 5: the
                                                      # generalization study's held-out instructions
-    libero_10: {tasks: "0,2,5", per_task: 20, views: image}        # soup + sauce into the basket / stove + moka pot / book into the caddy
+    libero_10: {tasks: "0,2,5", per_task: 20, views: "image,wrist_image"} # soup + sauce into the basket / stove + moka pot / book into the caddy
     libero_90: {tasks: "0-2", per_task: 2, views: image}         # pretraining corpus (with MimicGen)
     Coffee_D0: {tasks: "0", per_task: 2, views: "image,wrist_image"}
     Coffee_D1: {tasks: "0", per_task: 2, views: "image,wrist_image"}
@@ -141,8 +142,8 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
   inputs: [image, state]         # model.inputs for fine-tuning only (pretraining reads (V_t, L_t)): the
                                  # 8-D robot state too. Table 1's LaDA with it 41/84 against 25/84 on the
                                  # same pretraining and episodes, paired +19.0 pp [+6.7, +30.5] (docs/
-                                 # measurements.md); MimicGen's benchmarks add the wrist camera. CLIP-RT*
-                                 # reads the agentview frame only, as published
+                                 # measurements.md); LIBERO's and MimicGen's benchmarks add the wrist
+                                 # camera. CLIP-RT* reads the agentview frame only, as published
   feature_root: data/features
   augment: {enabled: false}      # OpenVLA's augmentation (paper profile); off at this data scale
   normalization: mean_std        # action targets (a - mean) / std: no clamp, so every recorded action
@@ -151,6 +152,8 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
   benchmarks:
     libero:                      # multi-task over Table 1's twelve LIBERO tasks (three a suite)
       chunk: 8
+      inputs: &libero_inputs [image, wrist_image, state]   # OpenVLA-OFT's LIBERO inputs: with the wrist
+                                 # camera 56/84 against 40/84 without, paired +19.0 pp [+8.2, +29.1]
       steps: 8000                # twelve tasks in one model, on cached features (~20 ms a step). The tiny
       sources: &table1_sources   # towers' four-task model took 5000 steps end to end (58/80 and 55/80 over
                                  # seeds 0 and 1; docs/measurements.md)
@@ -188,6 +191,7 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
     # in too: the bar that says whether a policy can do the task at all
     goal_r0:
       chunk: 8
+      inputs: *libero_inputs     # Table 1's recipe
       steps: 8000
       sources: *table1_sources
       source_ratio: {libero_goal: 0.0}   # libero_goal's other instructions (its training tasks) at r
@@ -196,6 +200,7 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
         "put the wine bottle on top of the cabinet": 0.0
     goal_r20:
       chunk: 8
+      inputs: *libero_inputs     # Table 1's recipe
       steps: 8000
       sources: *table1_sources
       source_ratio: {libero_goal: 0.2}   # libero_goal's other instructions (its training tasks) at r
@@ -204,6 +209,7 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
         "put the wine bottle on top of the cabinet": 0.0
     goal_r50:
       chunk: 8
+      inputs: *libero_inputs     # Table 1's recipe
       steps: 8000
       sources: *table1_sources
       source_ratio: {libero_goal: 0.5}   # libero_goal's other instructions (its training tasks) at r
@@ -212,6 +218,7 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
         "put the wine bottle on top of the cabinet": 0.0
     goal_counterpart:            # Table 1's recipe with the held-out instructions' demonstrations in
       chunk: 8
+      inputs: *libero_inputs
       steps: 8000
       sources: *table1_sources
     # multi-task study: single-task fine-tunes (the multi-task model is `mimicgen` above)
