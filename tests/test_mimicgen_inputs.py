@@ -36,11 +36,13 @@ def test_every_fine_tune_that_reads_the_wrist_has_wrist_frames_in_all_its_source
                 views = corpora[source]["views"].split(",")
                 assert "wrist_image" in views, f"finetune.benchmarks.{name} reads wrist_image; {source} renders {views}"
     # the default profile: MimicGen's policies (Table 2 and the single- vs multi-task study) read
-    # both cameras and the state, as its protocol; every other fine-tune the agentview frame and
-    # the state (it paid on Table 1); pretraining reads (V_t, L_t)
-    assert set(reading) >= {"mimicgen", "single_Stack", "single_StackThree", "single_Threading"}
+    # both cameras and the state, as its protocol, and so do LIBERO's (Table 1's and the
+    # generalization study's, which is Table 1's recipe: the wrist view paid on Table 1); the
+    # one-camera twin the agentview frame and the state; pretraining reads (V_t, L_t)
+    assert set(reading) >= {"mimicgen", "single_Stack", "single_StackThree", "single_Threading",
+                            "libero", "goal_r0", "goal_r20", "goal_r50", "goal_counterpart"}
     assert all(set(reading[n]) == {"image", "wrist_image", "state"} for n in reading)
-    assert p["finetune"]["inputs"] == ["image", "state"] and "inputs" not in p["finetune"]["benchmarks"]["libero"]
+    assert p["finetune"]["inputs"] == ["image", "state"] and "twin" not in reading
     assert base == ["image"]
     for name, c in corpora.items():        # every corpus says what it renders (dvc.yaml's --views)
         assert set(c["views"].split(",")) <= {"image", "wrist_image"} and "image" in c["views"].split(","), name
