@@ -306,14 +306,14 @@ class FinetuneConfig(RunConfig):
         ``source_ratio`` (each instruction of that source), then ``task_ratio``'s named
         instructions, then ``exclude_instructions`` (0). ``instructions_of(sources)`` lists the
         instructions in the given sources' frames (lada.train.finetuning reads their Parquet)."""
-        named = self.task_ratio if isinstance(self.task_ratio, dict) else {}
-        ratio: dict[str, float] | None = dict(named) if isinstance(self.task_ratio, dict) else None
-        if not isinstance(self.task_ratio, dict) and self.task_ratio != 1:
+        named = self.task_ratio if isinstance(self.task_ratio, dict) else None
+        ratio: dict[str, float] | None = None
+        if named is None and self.task_ratio != 1:
             ratio = {i: float(self.task_ratio) for i in instructions_of(self.sources)}
         if self.source_ratio:
             ratio = {**(ratio or {}), **{i: float(r) for name, r in sorted(self.source_ratio.items())
                                          for i in instructions_of({name: self.sources[name]})}}
-        if named:
+        if named is not None:
             ratio = {**(ratio or {}), **named}
         if self.exclude_instructions:
             ratio = {**(ratio or {}), **{i: 0.0 for i in self.exclude_instructions}}
