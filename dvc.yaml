@@ -535,6 +535,8 @@ stages:
       - lada/report_seeds.py
       - lada/report_rows.py
       - lada/variants.py
+      - lada/obs_inputs.py                 # lada.variants' CLIP-RT* context (lazily)
+      - lada/spatial.py
       - lada/soft_labels.py
       - lada/baselines/clip_rt.py
       - lada/stats.py

@@ -143,7 +143,8 @@ finetune:                        # lada.train.FinetuneConfig, one entry per fine
                                  # 8-D robot state too. Table 1's LaDA with it 41/84 against 25/84 on the
                                  # same pretraining and episodes, paired +19.0 pp [+6.7, +30.5] (docs/
                                  # measurements.md); LIBERO's and MimicGen's benchmarks add the wrist
-                                 # camera. CLIP-RT* reads the agentview frame only, as published
+                                 # camera. CLIP-RT* reads what LaDA reads (CLIP-RT as published: one
+                                 # agentview frame), so Table 1 compares the methods on one input set
   feature_root: data/features
   augment: {enabled: false}      # OpenVLA's augmentation (paper profile); off at this data scale
   normalization: mean_std        # action targets (a - mean) / std: no clamp, so every recorded action

@@ -79,7 +79,7 @@ def _image_stack(images: np.ndarray, n: int, device: str, name: str = "images") 
 def checkpoint_inputs(path: str | Path) -> tuple[str, ...]:
     """The observation inputs the policy of a checkpoint reads: its model's ``inputs`` (a
     checkpoint written before they existed: ``("image",)``), the image only for a family that
-    reads no other (CLIP-RT*). What the evaluator must render (lada.sim.episode.factory_inputs)."""
+    reads no other. What the evaluator must render (lada.sim.episode.factory_inputs)."""
     from lada.model import ModelConfig
     from lada.train import checkpoint as C
     ck = C.load(path, mmap=True)          # the config only: the weights are not read
@@ -95,6 +95,40 @@ def _to_space(canonical: np.ndarray, space: str) -> np.ndarray:
         return out
     from lada.actions import canonical_to_osc
     return canonical_to_osc(canonical)
+
+
+def obs_keywords(policy: Any, n: int, wrist: Any, state: Any, single: bool) -> dict[str, torch.Tensor]:
+    """The ``embed_obs`` keywords of n queries to ``policy`` (a LadaPolicy or ClipRtPolicy): the
+    wrist frames (n, H, W, 3) uint8 and the standardised states (n, D), each only where the policy
+    reads it (``policy.inputs``); a missing or malformed one is a ValueError naming it."""
+    who = type(policy).__name__
+    out: dict[str, torch.Tensor] = {}
+    if "wrist_image" in policy.inputs:
+        if wrist is None:
+            raise ValueError(f"{who}: the model reads wrist_image (model.inputs) and none was given")
+        out["wrist"] = (_image_batch(wrist, policy.device, "wrist_image") if single
+                        else _image_stack(wrist, n, policy.device, "wrist_images"))
+    if "state" in policy.inputs:
+        if state is None:
+            raise ValueError(f"{who}: the model reads state (model.inputs) and none was given")
+        s = np.asarray(state, dtype=np.float32)
+        s = s[None] if single else s
+        d = policy.model.cfg.state_dim
+        if s.shape != (n, d) or not np.isfinite(s).all():
+            want = (d,) if single else (n, d)
+            raise ValueError(f"state must be {want} finite numbers, got shape {np.asarray(state).shape}")
+        out["state"] = torch.from_numpy(policy.state_normalizer.normalize(s)).to(policy.device)
+    return out
+
+
+def _state_normalizer(path: Any, ck: dict, model: Any) -> Any:
+    """The checkpoint's robot-state standardisation, where its model reads the state; else None."""
+    from lada.train.normalize import StateNormalizer
+    if "state" not in model.cfg.inputs:
+        return None
+    if not ck.get("state_stats"):
+        raise ValueError(f"{path}: the model reads state and the checkpoint has no 'state_stats'")
+    return StateNormalizer(ck["state_stats"])
 
 
 class LadaPolicy:
@@ -115,39 +149,13 @@ class LadaPolicy:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, action_space: str = "osc_pose", device: str = "cpu") -> "LadaPolicy":
-        from lada.train.normalize import ActionNormalizer, StateNormalizer
+        from lada.train.normalize import ActionNormalizer
         model, ck, crop = build_model(path, device)
         if ck["kind"] != "finetune" or not _trained_for(ck, cls):
             raise ValueError(f"{path}: LadaPolicy needs an L1 fine-tuning checkpoint (kind {ck['kind']!r}, "
                              f"objective {ck.get('objective_name')!r}); CLIP-RT* checkpoints load with ClipRtPolicy")
-        state_norm = None
-        if "state" in model.cfg.inputs:
-            if not ck.get("state_stats"):
-                raise ValueError(f"{path}: the model reads state and the checkpoint has no 'state_stats'")
-            state_norm = StateNormalizer(ck["state_stats"])
         return cls(model, ActionNormalizer(ck["action_stats"], ck["normalization"]), crop, action_space, device,
-                   state_normalizer=state_norm)
-
-    def _obs(self, n: int, wrist: Any, state: Any, single: bool) -> dict[str, torch.Tensor]:
-        """The ``embed_obs`` keywords of n queries: the wrist frames (n, H, W, 3) uint8 and the
-        standardised states (n, D), each only where the model reads it (ValueError if not given)."""
-        out: dict[str, torch.Tensor] = {}
-        if "wrist_image" in self.inputs:
-            if wrist is None:
-                raise ValueError("LadaPolicy: the model reads wrist_image (model.inputs) and none was given")
-            out["wrist"] = (_image_batch(wrist, self.device, "wrist_image") if single
-                            else _image_stack(wrist, n, self.device, "wrist_images"))
-        if "state" in self.inputs:
-            if state is None:
-                raise ValueError("LadaPolicy: the model reads state (model.inputs) and none was given")
-            s = np.asarray(state, dtype=np.float32)
-            s = s[None] if single else s
-            d = self.model.cfg.state_dim
-            if s.shape != (n, d) or not np.isfinite(s).all():
-                want = (d,) if single else (n, d)
-                raise ValueError(f"state must be {want} finite numbers, got shape {np.asarray(state).shape}")
-            out["state"] = torch.from_numpy(self.state_normalizer.normalize(s)).to(self.device)
-        return out
+                   state_normalizer=_state_normalizer(path, ck, model))
 
     @torch.no_grad()
     def predict(self, image: np.ndarray, instruction: str, wrist_image: np.ndarray | None = None,
@@ -157,7 +165,7 @@ class LadaPolicy:
         from lada.train.augment import center_crop
         x = center_crop(_image_batch(image, self.device), self.crop_scale)
         m = self.model
-        obs = self._obs(1, wrist_image, state, single=True)
+        obs = obs_keywords(self, 1, wrist_image, state, single=True)
         A = m.embed_obs(x, [instruction], **obs) if obs else m.embed(x, [instruction])
         y = m.predict_actions(A)[0].float().cpu().numpy()                  # (K, 7) normalised
         return _to_space(self.normalizer.unnormalize(y), self.action_space)
@@ -172,7 +180,7 @@ class LadaPolicy:
         instructions = list(instructions)
         x = center_crop(_image_stack(images, len(instructions), self.device), self.crop_scale)
         m = self.model
-        obs = self._obs(len(instructions), wrist_images, states, single=False)
+        obs = obs_keywords(self, len(instructions), wrist_images, states, single=False)
         A = m.embed_obs(x, list(instructions), **obs) if obs else m.embed(x, list(instructions))
         y = m.predict_actions(A).float().cpu().numpy()                     # (B, K, 7) normalised
         return _to_space(self.normalizer.unnormalize(y), self.action_space)
@@ -188,16 +196,23 @@ class ClipRtPolicy:
     decided from scratch); ``gripper`` records the last command, per episode. For E envs in
     lockstep, :meth:`fork` gives siblings that share the model, the phrase-feature matrix and the
     instruction cache but keep their own record, and :meth:`predict_siblings` answers several
-    siblings' queries with one image-tower forward (the evaluator's ``lada.sim.pool.Runner`` does both)."""
+    siblings' queries with one image-tower forward (the evaluator's ``lada.sim.pool.Runner`` does both).
+
+    It reads what its model reads (``inputs``, the model's ``cfg.inputs``): the agentview frame, and
+    the wrist frame and robot state where the model has them, as LaDA's policy does. CLIP-RT as
+    published reads one agentview frame; a model with ``inputs: [image]`` is that."""
 
     TEXT_CACHE_SIZE = 4096                          # distinct instruction strings kept, then cleared
-    inputs: tuple[str, ...] = ("image",)            # the published baseline sees the agentview frame only
 
     def __init__(self, model: Any, crop_scale: float, action_space: str = "osc_pose", repeat: int = 1,
-                 device: str = "cpu", *, vocabulary: Any) -> None:
+                 device: str = "cpu", *, vocabulary: Any, state_normalizer: Any = None) -> None:
         if action_space not in ACTION_SPACES or repeat < 1:
             raise ValueError(f"need action_space in {ACTION_SPACES} and repeat >= 1, got {action_space!r}, {repeat}")
         self.model, self.crop_scale, self.action_space, self.repeat, self.device = model, crop_scale, action_space, repeat, device
+        self.inputs: tuple[str, ...] = tuple(model.cfg.inputs)
+        if "state" in self.inputs and state_normalizer is None:
+            raise ValueError("ClipRtPolicy: the model reads state and no state_stats were given (state_normalizer)")
+        self.state_normalizer = state_normalizer
         self.vocabulary = vocabulary                # lada.baselines.clip_rt.Vocabulary: the training run's
         with torch.no_grad():                       # (P, E) phrase features, in the vocabulary's id order
             self.class_text = torch.nn.functional.normalize(
@@ -218,7 +233,8 @@ class ClipRtPolicy:
         if not ck.get("clip_rt_vocabulary"):
             raise ValueError(f"{path}: a CLIP-RT* checkpoint without 'clip_rt_vocabulary' (written before "
                              f"the per-group vocabulary): train it again")
-        return cls(model, crop, action_space, repeat, device, vocabulary=Vocabulary.from_dict(ck["clip_rt_vocabulary"]))
+        return cls(model, crop, action_space, repeat, device, vocabulary=Vocabulary.from_dict(ck["clip_rt_vocabulary"]),
+                   state_normalizer=_state_normalizer(path, ck, model))
 
     def reset(self) -> None:
         self.gripper = 0.0                          # canonical: episodes start open (a record only)
@@ -251,30 +267,39 @@ class ClipRtPolicy:
             feat = self.text_cache[instruction] = m.embed_texts(prompted([instruction]), trim=True)
         return feat
 
-    def _classes(self, pixels: torch.Tensor, instructions: list[str]) -> np.ndarray:
-        """(B, H, W, 3) uint8 tensor, B instructions -> (B, 7) phrase ids, the best of each group:
-        one image-tower forward, each row's text feature from the cache."""
+    def classes(self, pixels: torch.Tensor, instructions: list[str],
+                obs: dict[str, torch.Tensor] | None = None) -> np.ndarray:
+        """(B, H, W, 3) uint8 tensor, B instructions, the other inputs' keywords (:func:`obs_keywords`)
+        -> (B, 7) phrase ids, the best of each group: one image-tower forward (and one of the wrist
+        frames), each row's text feature from the cache."""
         from lada.baselines.clip_rt import context
+        from lada.obs_inputs import add_inputs
         from lada.train.augment import center_crop
         m = self.model
-        v = m.encode_image(m.preprocess(center_crop(pixels, self.crop_scale)))
+        v = m.encode_image(m.preprocess(center_crop(pixels, self.crop_scale)))   # (B, E)
+        if self.inputs != ("image",):
+            obs = obs or {}
+            v = add_inputs(m, v, obs.get("wrist"), obs.get("state"), self.inputs)
         ctx = context(v, torch.cat([self._text(s) for s in instructions])).float()
         return self.vocabulary.best(torch.nn.functional.normalize(ctx, dim=-1) @ self.class_text.T)
 
     @torch.no_grad()
-    def predict(self, image: np.ndarray, instruction: str) -> np.ndarray:
-        """(H, W, 3) uint8, str -> (repeat, 7) float32 actions in ``action_space`` units."""
-        cls = self._classes(_image_batch(image, self.device), [instruction])
+    def predict(self, image: np.ndarray, instruction: str, wrist_image: np.ndarray | None = None,
+                state: np.ndarray | None = None) -> np.ndarray:
+        """(H, W, 3) uint8, str (, wrist (H', W', 3) uint8, state (D,)) -> (repeat, 7) float32
+        actions in ``action_space`` units. The wrist frame and state are read only where the model reads them."""
+        obs = obs_keywords(self, 1, wrist_image, state, single=True)
+        cls = self.classes(_image_batch(image, self.device), [instruction], obs)
         a = self.vocabulary.decode(cls)                                     # (1, 7) canonical
         self.gripper = float(a[0, 6])
         return _to_space(np.repeat(a, self.repeat, axis=0), self.action_space)
 
     @torch.no_grad()
-    def predict_siblings(self, siblings: list["ClipRtPolicy"], images: np.ndarray,
-                         instructions: list[str]) -> np.ndarray:
+    def predict_siblings(self, siblings: list["ClipRtPolicy"], images: np.ndarray, instructions: list[str],
+                         wrist_images: np.ndarray | None = None, states: np.ndarray | None = None) -> np.ndarray:
         """B siblings (this policy's forks, this one included or not, each at most once), (B, H, W, 3)
-        uint8, B instructions -> (B, repeat, 7) float32: row i is ``siblings[i].predict(images[i],
-        instructions[i])`` (up to the image tower's float rounding at batch B), in one image-tower
+        uint8, B instructions (, wrist (B, H', W', 3) uint8, states (B, D)) -> (B, repeat, 7) float32:
+        row i is ``siblings[i].predict(images[i], instructions[i], ...)`` (up to the image tower's float rounding at batch B), in one image-tower
         forward (batch 4 costs ~2x batch 1, not 4x). Each row's gripper command is recorded in its
         own sibling; nothing is updated when the call raises, so the caller may then ask each row
         on its own."""
@@ -285,7 +310,8 @@ class ClipRtPolicy:
             raise ValueError("a sibling appears twice: one episode asks once a step")
         if any(getattr(p, "family", None) is not self.family for p in siblings):
             raise ValueError("predict_siblings needs forks of this policy (or the policy it was forked from)")
-        cls = self._classes(_image_stack(images, len(instructions), self.device), instructions)
+        obs = obs_keywords(self, len(instructions), wrist_images, states, single=False)
+        cls = self.classes(_image_stack(images, len(instructions), self.device), instructions, obs)
         a = self.vocabulary.decode(cls)                                     # (B, 7) canonical
         out = _to_space(np.repeat(a[:, None, :], self.repeat, axis=1), self.action_space)
         for p, g in zip(siblings, a[:, 6]):

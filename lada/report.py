@@ -144,8 +144,9 @@ def _notes(spec: TableSpec, rows: Sequence[MeasuredRow]) -> list[str]:
     reads = {row.model: row.inputs for row in rows if row.inputs}
     if reads:   # the paper's LaDA reads (V_t, L_t): the agentview frame and the instruction
         notes.append("Observations each measured policy read besides the instruction: " + "; ".join(
-            f"{m}: {', '.join(i)}" for m, i in reads.items()) + " (image = agentview; the paper's LaDA reads "
-            "the agentview frame only, MimicGen's protocol gives wrist_image and state too).")
+            f"{m}: {', '.join(i)}" for m, i in reads.items()) + " (image = agentview; the paper's LaDA and "
+            "CLIP-RT as published read the agentview frame only, MimicGen's protocol gives wrist_image and "
+            "state too; here CLIP-RT* reads what LaDA reads, so the two differ in the method alone).")
     counts = seed_counts(rows)
     if any(n > 1 for n in counts):
         notes.append(SEED_NOTE.format(seeds=", ".join(map(str, counts))))

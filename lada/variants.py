@@ -43,10 +43,19 @@ def _action_embedding(model: Any, images: Any, texts: list[str], **obs: Any) -> 
     return model.embed_obs(images, texts, **obs) if obs else model.embed(images, texts)
 
 
-def _clip_rt_context(model: Any, images: Any, texts: list[str]) -> Any:
-    """CLIP-RT*'s context ``normalize(v) + normalize(l)``: no FiLM, adapter or heads."""
+def _clip_rt_context(model: Any, images: Any, texts: list[str], wrist: Any = None, state: Any = None,
+                     inputs: tuple[str, ...] | None = None) -> Any:
+    """CLIP-RT*'s context ``normalize(v) + normalize(l)``: no FiLM, adapter or primitive heads.
+    ``v`` is the agentview feature plus those of the model's other observation inputs (``inputs``,
+    default the model's ``cfg.inputs``), summed as LaDA sums them before FiLM (lada.obs_inputs):
+    both methods read the same observations, so their comparison is of the method alone."""
     from lada.baselines.clip_rt import context
-    return context(model.image_features(images), model.embed_texts(texts, trim=True))
+    from lada.obs_inputs import add_inputs
+    v = model.image_features(images)                                      # (B, E)
+    use = tuple(model.cfg.inputs) if inputs is None else tuple(inputs)
+    if use != ("image",):
+        v = add_inputs(model, v, wrist, state, use)
+    return context(v, model.embed_texts(texts, trim=True))
 
 
 def _import(path: str) -> Any:
@@ -56,7 +65,7 @@ def _import(path: str) -> Any:
 
 _LOGIT = ("clip.logit_scale", "clip.logit_bias")      # CLIP's own contrastive scale: never trained
 # the heads of the optional observation inputs (lada.model.OBS_HEAD_PREFIXES): pretraining learns the
-# action representation from (V_t, L_t) only, and CLIP-RT* never reads them, so they stay frozen there
+# action representation from (V_t, L_t) only, so they stay frozen there; fine-tuning trains them
 _OBS_HEADS = ("wrist_head.", "state_proj.")
 # the classes the registry names live in modules that import it: referred to by "module:Class"
 PRETRAIN_OBJECTIVE = "lada.train.objectives:PretrainObjective"
@@ -77,6 +86,7 @@ class Family:
     finetune_frozen: tuple[str, ...]    # ... and that fine-tuning freezes
     # reads the model's optional observation inputs (ModelConfig.inputs: wrist_image, state) in
     # fine-tuning, evaluation and serving; False: the agentview frame and the instruction only
+    # (CLIP-RT as published; both families here read them, so that they see the same observations)
     reads_inputs: bool = False
 
     @property
@@ -117,7 +127,9 @@ CLIP_RT_FAMILY = Family(
     name="clip_rt", finetune_objective="clip_rt", motion_classes=True, prompt=_clip_rt_prompt,
     embedding=_clip_rt_context, policy="lada.policy:ClipRtPolicy",
     pretrain_frozen=("action_head.", "heads.", "film.", "adapter.", *_OBS_HEADS, *_LOGIT),
-    finetune_frozen=("action_head.", "heads.", "film.", "adapter.", *_OBS_HEADS, *_LOGIT))
+    # the inputs' heads train here, as LaDA's do: CLIP-RT* reads what LaDA reads (issue 39)
+    finetune_frozen=("action_head.", "heads.", "film.", "adapter.", *_LOGIT),
+    reads_inputs=True)
 
 # FinetuneConfig.objective -> its family, in the order configs list them
 FINETUNE_OBJECTIVES: dict[str, Family] = {f.finetune_objective: f for f in (LADA_FAMILY, CLIP_RT_FAMILY)}

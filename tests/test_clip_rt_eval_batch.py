@@ -76,7 +76,7 @@ def _keyed_policy(model, repeat: int = 1) -> ClipRtPolicy:
     p.class_text = _keyed_class_text(p, INSTRUCTIONS)
     for ref, cls in zip(REFS, REF_CLASSES):                 # the keying holds, or the tests mean nothing
         for s in INSTRUCTIONS:
-            assert p._classes(torch.from_numpy(ref)[None], [s])[0].tolist() == cls.tolist()
+            assert p.classes(torch.from_numpy(ref)[None], [s])[0].tolist() == cls.tolist()
     return p
 
 
@@ -167,8 +167,8 @@ def test_predict_siblings_rows_are_each_forks_own_predict(model, keyed_by):
     batch = p.predict_siblings(forks, images, instructions)
     assert batch.shape == (3, 2, 7) and batch.dtype == np.float32
     with torch.no_grad():
-        batch_cls = p._classes(torch.from_numpy(images), instructions)
-        alone_cls = [p._classes(torch.from_numpy(images[i])[None], [instructions[i]])[0].tolist() for i in range(3)]
+        batch_cls = p.classes(torch.from_numpy(images), instructions)
+        alone_cls = [p.classes(torch.from_numpy(images[i])[None], [instructions[i]])[0].tolist() for i in range(3)]
     assert batch_cls.tolist() == alone_cls
     if keyed_by == "image":
         assert alone_cls == [REF_CLASSES[k].tolist() for k in (1, 0, 3)]
@@ -318,3 +318,34 @@ def test_evaluation_with_three_envs_gives_one_env_outcomes_with_batched_forks(mo
     assert runs[3][1] == runs[1][1]                                          # the same actions, step by step
     assert runs[1][2] == runs[3][2] == 1                                     # one policy built; forks after
     assert runs[1][3] == [] and max(runs[3][3]) == 3
+
+
+def test_answer_passes_the_wrist_frames_and_states_to_the_siblings(tmp_path, monkeypatch):
+    """A CLIP-RT* policy reading the wrist frame and state (issue 39): the lockstep rows' extras reach
+    ``predict_siblings`` stacked, in one call, and each row's answer is its own ``predict``."""
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).parent))
+    from train_fixtures import random_obs_checkpoint
+
+    from lada.policy import load_policy
+    p = load_policy(random_obs_checkpoint(tmp_path / "model.pt", objective="clip_rt"))
+    forks = [p, p.fork(), p.fork()]
+    seen = []
+    real = ClipRtPolicy.predict_siblings
+    monkeypatch.setattr(ClipRtPolicy, "predict_siblings",
+                        lambda self, sib, im, ins, **kw: (seen.append(sorted((k, v.shape) for k, v in kw.items())),
+                                                          real(self, sib, im, ins, **kw))[1])
+    rng = np.random.default_rng(3)
+    live = []
+    for k, f in enumerate(forks):
+        slot = _slot(k, f, REFS[k], TASKS[k % 2])
+        slot.extras = {"wrist_image": rng.integers(0, 256, (S, S, 3), dtype=np.uint8),
+                       "state": rng.normal(0, 1, 8).astype(np.float32)}
+        live.append(slot)
+    twins = [f.fork() for f in forks]
+    answers = pool.Runner({}, [], {}, {})._answer(live)
+    assert seen == [[("states", (3, 8)), ("wrist_images", (3, S, S, 3))]]
+    for k in range(3):
+        np.testing.assert_allclose(answers[k], twins[k].predict(REFS[k], TASKS[k % 2].instruction, **live[k].extras),
+                                   atol=1e-6)

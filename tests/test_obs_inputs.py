@@ -188,7 +188,8 @@ def _train(tmp_path, monkeypatch, inputs, **extra):
     made = record_finetune_objectives(monkeypatch)
     frames = tmp_path / "frames"
     write_frames(frames, episodes=6, steps=8, size=32, wrist=True, state=True)
-    cfg = FinetuneConfig(objective="l1", model={"chunk": 4, "inputs": list(inputs)}, sources={"fx": str(frames)},
+    extra = {"objective": "l1", **extra}
+    cfg = FinetuneConfig(model={"chunk": 4, "inputs": list(inputs)}, sources={"fx": str(frames)},
                          heldout_fraction=0.2, **TINY, **extra)
     finetune(cfg, tmp_path / "run")
     return made[0], cfg, tmp_path / "run" / "model.pt"
@@ -266,13 +267,54 @@ def test_pretraining_leaves_the_new_inputs_out_and_fine_tuning_adds_them(tmp_pat
     assert torch.load(tmp_path / "ft" / "model.pt", weights_only=True)["model"]["wrist_head.weight"].any()
 
 
-def test_clip_rt_fine_tuning_ignores_the_inputs():
+def test_clip_rt_reads_and_trains_the_inputs_as_lada_does(tmp_path, monkeypatch):
+    """CLIP-RT* reads LaDA's observations (issue 39): its fine-tuning trains the inputs' heads, its
+    context starts as the image-only one (zero heads), and its checkpoint rebuilds a policy that
+    reads them, in one query and in a batch of siblings alike."""
+    from lada.baselines.clip_rt import context
+    from lada.obs_inputs import add_inputs
+    from lada.policy import ClipRtPolicy, checkpoint_inputs, load_policy
     from lada.train.objectives import FinetuneObjective
-    m = LadaModel(ModelConfig(chunk=4, inputs=ALL))
+    torch.manual_seed(0)
+    m = LadaModel(ModelConfig(chunk=4, inputs=ALL)).eval()
     obj = FinetuneObjective(m, "clip_rt")
-    assert not any(p.requires_grad for n, p in m.named_parameters() if n.startswith(("wrist_head.", "state_proj.")))
-    assert obj.embed(_frames(2), ["x", "y"]).shape == (2, m.embed_dim)          # no wrist, no state needed
-    assert obj.family.inputs(m.cfg.inputs) == ("image",)
+    assert all(p.requires_grad for n, p in m.named_parameters() if n.startswith(("wrist_head.", "state_proj.")))
+    assert obj.family.inputs(m.cfg.inputs) == ALL
+    x, w, st = _frames(2), _frames(2, seed=1), torch.randn(2, 8)
+    with torch.no_grad():
+        plain = context(m.image_features(x), m.embed_texts(obj.family.prompt(["x", "y"]), trim=True))
+        np.testing.assert_array_equal(obj.embed(x, ["x", "y"], wrist=w, state=st).numpy(), plain.numpy())  # zero start
+    with pytest.raises(ValueError, match="wrist_image"):
+        obj.embed(x, ["x", "y"], state=st)
+    writer, cfg, path = _train(tmp_path, monkeypatch, ALL, objective="clip_rt")
+    ck = torch.load(path, weights_only=True)
+    assert ck["objective_name"] == "clip_rt" and ck["state_stats"]
+    assert ck["model"]["wrist_head.weight"].abs().sum() > 0 and ck["model"]["state_proj.weight"].abs().sum() > 0
+    policy = load_policy(path)
+    assert isinstance(policy, ClipRtPolicy) and policy.inputs == ALL and checkpoint_inputs(path) == ALL
+    rng = np.random.default_rng(0)
+    image, wrist, wrist2 = (rng.integers(0, 256, (80, 80, 3), dtype=np.uint8) for _ in range(3))
+    state = (rng.normal(0, 0.1, 8) + np.arange(8)).astype(np.float32)
+    got = policy.predict(image, "open the drawer", wrist_image=wrist, state=state)
+    assert got.shape == (1, 7)
+    a, b = policy.fork(), policy.fork()
+    batch = policy.predict_siblings([a, b], np.stack([image, image]), ["open the drawer"] * 2,
+                                    wrist_images=np.stack([wrist, wrist2]), states=np.stack([state, state + 3]))
+    np.testing.assert_allclose(batch[0], got, atol=1e-6)
+    # the wrist frame and the state are read: other ones change the context
+    pm = policy.model
+    with torch.no_grad():
+        v = pm.image_features(torch.from_numpy(image)[None])
+        c0, c1 = (context(add_inputs(pm, v, torch.from_numpy(wv)[None],
+                                     torch.from_numpy(policy.state_normalizer.normalize(sv[None])), ALL),
+                          policy._text("open the drawer")) for wv, sv in ((wrist, state), (wrist2, state + 3)))
+    assert (c0 - c1).abs().max() > 1e-4
+    with pytest.raises(ValueError, match="ClipRtPolicy: the model reads state"):
+        policy.predict(image, "open the drawer", wrist_image=wrist)
+    # the published baseline: a model of the agentview frame only needs nothing else
+    _, _, path1 = _train(tmp_path / "one", monkeypatch, ("image",), objective="clip_rt")
+    one = load_policy(path1)
+    assert one.inputs == ("image",) and one.predict(image, "open the drawer").shape == (1, 7)
 
 
 # ---- the feature cache ----------------------------------------------------------------------------

@@ -531,6 +531,32 @@ def test_a_policy_reading_wrist_and_state_is_served_as_it_answers_in_process(obs
         np.testing.assert_array_equal(client.predict(im, "x", wrist_image=wr, state=_state(0)), plain.predict(im, "x"))
 
 
+def test_a_clip_rt_policy_reading_wrist_and_state_is_served_as_it_answers_in_process(tmp_path):
+    """CLIP-RT* reads what LaDA reads (issue 39): its server asks for the same keys and answers each
+    request as the policy does in process, one at a time and in a batch."""
+    path = random_obs_checkpoint(tmp_path / "clip_rt-libero" / "model.pt", OBS, objective="clip_rt")
+    ref = load_policy(path)
+    assert ref.inputs == OBS
+    with running(path) as (server, url), PolicyClient(url) as client:
+        m = client.metadata
+        assert m["policy"] == "ClipRtPolicy" and m["inputs"] == list(OBS)
+        assert set(m["observation_keys"]) == {"observation/image", "observation/wrist_image", "observation/state", "prompt"}
+        for i, (im, wr) in enumerate(zip(_images(3), _images(3, seed=5, size=48))):
+            got = client.predict(im, "open the drawer", wrist_image=wr, state=_state(i))
+            np.testing.assert_array_equal(got, ref.predict(im, "open the drawer", wrist_image=wr, state=_state(i)))
+        with pytest.raises(PolicyServerError, match="missing"):
+            client._call({"observation/image": _images(1)[0], "observation/state": _state(0), "prompt": "x"})
+    served = ServedPolicy(load_policy(path))
+    ims, wrs = _images(4), _images(4, seed=1)
+    extras = [{"wrist_image": w, "state": _state(i)} for i, w in enumerate(wrs)]
+    got = served.infer_batch(ims, ["open the drawer"] * 4, [Session() for _ in ims], extras)
+    for g, im, e in zip(got, ims, extras):
+        _same_actions(g, ref.predict(im, "open the drawer", **e))
+    # the answers depend on the wrist frame and the state: the batch is not one answer repeated
+    alone = [ref.predict(ims[0], "open the drawer", wrist_image=w, state=_state(i) * 50) for i, w in enumerate(wrs)]
+    assert len({a.tobytes() for a in alone}) > 1
+
+
 class _Logged:
     """A factory whose policy logs (frame sha256s, state, actions) of every query and passes on what
     the wrapped policy reads: two evaluations that log the same saw and did the same."""

@@ -145,17 +145,19 @@ def write_frames(directory, episodes: int = 6, steps: int = 8, size: int = 32, s
     (out / "stats.json").write_text(json.dumps(compute_stats(act)))
 
 
-def random_obs_checkpoint(path, inputs=("image", "wrist_image", "state"), chunk: int = 4, seed: int = 0):
-    """A LaDA fine-tuning checkpoint of a randomly initialised tiny model reading ``inputs``, with
-    its wrist head and state projection drawn at random too (not their zero start, so the answers
+def random_obs_checkpoint(path, inputs=("image", "wrist_image", "state"), chunk: int = 4, seed: int = 0,
+                          objective: str = "l1"):
+    """A fine-tuning checkpoint of a randomly initialised tiny model reading ``inputs``, with its
+    wrist head and state projection drawn at random too (not their zero start, so the answers
     depend on every input), and action / state statistics: a policy in a second, no training.
-    Returns ``path``."""
+    ``objective``: "l1" (LaDA) or "clip_rt" (CLIP-RT*, with a vocabulary fitted to the synthetic
+    actions). Returns ``path``."""
     from lada.model import OBS_HEAD_PREFIXES, LadaModel
     from lada.train import FinetuneConfig
     from lada.train import checkpoint as C
     from lada.train.normalize import compute_stats
 
-    cfg = FinetuneConfig(objective="l1", model={"chunk": chunk, "inputs": list(inputs)})
+    cfg = FinetuneConfig(objective=objective, model={"chunk": chunk, "inputs": list(inputs)})
     torch.manual_seed(seed)
     model = LadaModel(cfg.model, cfg.spec())
     with torch.no_grad():
@@ -166,7 +168,10 @@ def random_obs_checkpoint(path, inputs=("image", "wrist_image", "state"), chunk:
     act, _ = _make_actions(rng, 64)
     ck = {"kind": "finetune", "config": cfg.to_dict(), "model": model.state_dict(), "step": 0,
           "primitive_spec": cfg.spec().to_dict(), "action_stats": compute_stats(act), "normalization": "q01_q99",
-          "objective_name": "l1"}
+          "objective_name": objective}
+    if objective == "clip_rt":
+        from lada.baselines.clip_rt import fit_vocabulary
+        ck["clip_rt_vocabulary"] = fit_vocabulary(act).to_dict()
     if "state" in inputs:
         ck["state_stats"] = {"mean": [0.1 * i for i in range(8)], "std": [0.05 + 0.01 * i for i in range(8)]}
     C.save(path, ck)

@@ -62,10 +62,10 @@ class ServedPolicy:
         for idx in groups.values():
             batch = np.stack([images[i] for i in idx])
             texts = [prompts[i] for i in idx]
+            stacked = {_BATCH_KEYWORDS[n]: np.stack([extras[i][n] for i in idx]) for n in extras[idx[0]]}
             if self.is_clip_rt:
-                chunks = self._clip_rt(batch, texts, [sessions[i] for i in idx])
+                chunks = self._clip_rt(batch, texts, [sessions[i] for i in idx], stacked)
             else:
-                stacked = {_BATCH_KEYWORDS[n]: np.stack([extras[i][n] for i in idx]) for n in extras[idx[0]]}
                 chunks = self._lada(batch, texts, stacked)
             for j, i in enumerate(idx):
                 out[i] = np.ascontiguousarray(chunks[j], dtype=np.float32)
@@ -87,13 +87,15 @@ class ServedPolicy:
         y = m.predict_actions(m.adapter(m.fuse(m.encode_image(self._pixels(batch)), m.embed_texts(list(texts))))).float().cpu().numpy()
         return _to_space(p.normalizer.unnormalize(y), p.action_space)
 
-    def _clip_rt(self, batch: np.ndarray, texts: list[str], sessions: list[Session]) -> np.ndarray:
-        from lada.baselines.clip_rt import context, prompted
-        from lada.policy import _to_space
+    def _clip_rt(self, batch: np.ndarray, texts: list[str], sessions: list[Session],
+                 extras: dict[str, np.ndarray] | None = None) -> np.ndarray:
+        """``extras``: as :meth:`_lada`'s. The policy's own query path (``ClipRtPolicy.classes``),
+        without its per-episode gripper record: each session keeps its own."""
+        from lada.policy import _image_stack, _to_space, obs_keywords
         p = self.policy
-        m = p.model
-        ctx = context(m.encode_image(self._pixels(batch)), m.embed_texts(prompted(texts), trim=True)).float()
-        cls = p.vocabulary.best(torch.nn.functional.normalize(ctx, dim=-1) @ p.class_text.T)   # (B, 7) phrase ids
+        ex = extras or {}
+        obs = obs_keywords(p, len(texts), ex.get("wrist_images"), ex.get("states"), single=False)
+        cls = p.classes(_image_stack(batch, len(texts), p.device), list(texts), obs)   # (B, 7) phrase ids
         a = p.vocabulary.decode(cls)                                        # (B, 7) canonical
         for s, g in zip(sessions, a[:, 6]):
             s.gripper = float(g)

@@ -150,7 +150,7 @@ def episode(env: Any, policy: Any, task: TaskSpec, init_index: int, proto: EvalP
     answer (a (K, 7) chunk, or the exception the query raised), returns the record
     (``StopIteration.value``). ``extras``: the other inputs the policy reads, as ``predict``
     keywords (``wrist_image`` (H, W, 3) uint8, ``state`` (8,) float32); {} for a policy that
-    reads the agentview frame only.
+    reads the agentview frame only (``inputs`` = ("image",)).
 
     Resets the policy (``policy.reset()``, where it has one) and seeds the RNGs at the start. Policy
     exceptions become the record's ``failure_reason``; env exceptions propagate. A policy reading

@@ -200,7 +200,8 @@ class Runner:
         object they share, and by the shapes of the extra inputs (wrist frame, state) the policy
         reads. A group of more than one row is asked in one call, ``predict_batch(images
         (B, H, W, 3), instructions)`` (with ``wrist_images=`` (B, H, W, 3) and ``states=`` (B, D)
-        where the rows carry them) or ``predict_siblings(policies, images, instructions)``, each
+        where the rows carry them) or ``predict_siblings(policies, images, instructions)`` (the same
+        keywords), each
         -> (B, K, 7); if that call raises or returns another shape, each row is asked on its own, so
         a bad row fails only its episode."""
         answers: list[Any] = [None] * len(live)
@@ -222,7 +223,7 @@ class Runner:
                         batch = np.asarray(policy.predict_batch(images, instructions, **extras))
                     else:
                         batch = np.asarray(policy.predict_siblings([live[k].policy for k in rows], images,
-                                                                   instructions))
+                                                                   instructions, **extras))
                     if batch.ndim != 3 or batch.shape[0] != len(rows):
                         raise ValueError(f"batched query returned shape {batch.shape} for {len(rows)} queries")
                 except Exception:

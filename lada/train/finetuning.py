@@ -115,7 +115,7 @@ def _instructions(sources: Mapping[str, str]) -> list[str]:
 def build_datasets(cfg: FinetuneConfig, image_size: int, info: D.DistInfo, features: Any = None,
                    inputs: tuple[str, ...] = ("image",)) -> tuple[Any, Any]:
     """(training, held-out) FinetuneDataset of ``cfg.sources``; ``inputs``: the observation
-    inputs the objective reads (the model's, for LaDA; the image only, for CLIP-RT*)."""
+    inputs the objective reads (the model's: LaDA and CLIP-RT* read the same)."""
     if not cfg.sources:
         raise ValueError("fine-tuning needs data: give cfg.sources (name -> frames dir) or train_data")
     from lada.data.frames import FinetuneDataset
@@ -211,7 +211,7 @@ def finetune(cfg: FinetuneConfig, out_dir: str | Path, log_fn: LogFn | None = No
     if pre is not None and objective.family.motion_classes and checkpoint_family(pre) is objective.family:
         objective.clip_rt.load_state_dict({k[len("clip_rt."):]: v for k, v in pre["objective"].items()
                                            if k.startswith("clip_rt.")})
-    # the observation inputs this run reads: the model's (LaDA) or the agentview frame (CLIP-RT*)
+    # the observation inputs this run reads: the model's, for both families (lada.variants)
     reads = objective.family.inputs(cfg.model.inputs)
     if train_data is None:
         train_data, heldout_data = build_datasets(cfg, model.image_size, info, feature_cache(cfg, model), reads)
