@@ -101,9 +101,8 @@ def main() -> None:
     if "wrist_image" in getattr(policy, "inputs", ()):
         from dataclasses import replace
         proto = replace(proto, wrist=True)
-    from lada.sim.base import make_env
-    env = make_env(task, image_size=proto.image_size, camera=proto.camera, wrist=proto.wrist,
-                   reflections=proto.reflections, multisample=proto.multisample, meshes=proto.meshes)
+    from lada.sim.episode import protocol_env
+    env = protocol_env(task, proto)
     rows = []
     for i in _inits(a.inits):
         rows += episode_rows(env, policy, task, [i], proto)

@@ -41,14 +41,14 @@ def _demo_frame_vs_eval_input(suite: str, task_id: int) -> float:
     from lada.data.frames import decode_resize
     from lada.sim import demos as D
     from lada.sim.base import get_suite, make_env
+    from lada.sim.episode import protocol_env
 
     params = load_params()
     size, opts = image_size(params, suite), render_options(params)
     task = get_suite(suite)[task_id]
     # the evaluator's env: the task protocol with params' size and render options applied
     proto = dataclasses.replace(task.protocol, image_size=size, **opts)
-    ev = make_env(task, image_size=proto.image_size, camera=proto.camera, wrist=proto.wrist,
-                  **{k: getattr(proto, k) for k in opts})
+    ev = protocol_env(task, proto)
     ev.reset(0)
     rng = np.random.default_rng(0)
     for _ in range(12):

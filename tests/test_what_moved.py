@@ -30,9 +30,9 @@ def test_the_expert_moves_and_lifts_the_bowl_and_a_still_policy_moves_nothing():
     recorded actions, replayed through the evaluator's episode loop, succeed and move the bowl,
     lifted; zero motion (the gripper held open) moves nothing and fails."""
     from lada.policy import ReplayPolicy
-    from lada.sim.base import get_suite, make_env, make_expert
+    from lada.sim.base import get_suite, make_expert
     from lada.sim.demos import horizon, run_expert
-    from lada.sim.episode import protocol_for
+    from lada.sim.episode import protocol_env, protocol_for
     from pipeline.params import image_size, load_params, render_options
 
     wm = _script()
@@ -40,8 +40,7 @@ def test_the_expert_moves_and_lifts_the_bowl_and_a_still_policy_moves_nothing():
     task = get_suite("libero_goal")[4]
     assert "bowl on top of the cabinet" in task.instruction
     proto = protocol_for(task, {**render_options(params), "image_size": image_size(params, "libero_goal")})
-    env = make_env(task, image_size=proto.image_size, camera=proto.camera, wrist=False,
-                   reflections=proto.reflections, multisample=proto.multisample, meshes=proto.meshes)
+    env = protocol_env(task, proto, wrist=False)
     try:
         env.reset(0)
         ep = run_expert(env, make_expert(task), task, horizon(task))

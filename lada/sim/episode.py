@@ -50,6 +50,18 @@ def policy_identity(factory: Callable[[], Any]) -> str:
     return _qualname(type(factory))
 
 
+# the EvalProtocol fields that decide how an env renders: its make_env options, and the key under
+# which an evaluator keeps one env (lada.sim.pool) for as long as they stay the same
+RENDER_FIELDS = ("image_size", "camera", "wrist", "reflections", "multisample", "meshes")
+
+
+def protocol_env(task: TaskSpec, proto: EvalProtocol, **overrides: Any) -> Any:
+    """The env of ``task`` rendering as ``proto`` says (``RENDER_FIELDS``; ``overrides`` replace
+    some, e.g. ``wrist=False``), as the evaluator builds it: ``lada.sim.base.make_env``."""
+    from lada.sim.base import make_env
+    return make_env(task, **{**{k: getattr(proto, k) for k in RENDER_FIELDS}, **overrides})
+
+
 def policy_inputs(policy: Any) -> tuple[str, ...]:
     """What a policy reads: its ``inputs`` (a tuple, or a method returning one), else ``("image",)``."""
     got = getattr(policy, "inputs", None)

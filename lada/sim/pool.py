@@ -18,7 +18,7 @@ from typing import Any, Callable, Generator
 import numpy as np
 
 from lada.sim.base import EvalProtocol, Policy, TaskSpec
-from lada.sim.episode import episode, make_record, query_policy
+from lada.sim.episode import RENDER_FIELDS, episode, make_record, protocol_env, query_policy
 from lada.sim.records import part_path, save_video, write_records
 
 
@@ -30,15 +30,10 @@ class _EnvCache:
         self.env: Any = None
 
     def get(self, task: TaskSpec, proto: EvalProtocol) -> Any:
-        from lada.sim.base import make_env
-
-        key = (task.suite, task.task_id, proto.image_size, proto.camera, proto.wrist, proto.reflections,
-               proto.multisample, proto.meshes)
+        key = (task.suite, task.task_id, *(getattr(proto, k) for k in RENDER_FIELDS))
         if key != self.key:
             self.drop()
-            self.env = make_env(task, image_size=proto.image_size, camera=proto.camera, wrist=proto.wrist,
-                                reflections=proto.reflections, multisample=proto.multisample,
-                                meshes=proto.meshes)
+            self.env = protocol_env(task, proto)
             self.key = key
         # Visual perturbations (lada.sim.perturb) are set on every episode's env, so an env kept from
         # a perturbed evaluation renders unperturbed in the next one; the env applies them at reset.
